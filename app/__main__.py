@@ -1,0 +1,3 @@
+from facerecon.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Landmarks, tissue depths, the template head, the thin-plate warp and evaluation."""
