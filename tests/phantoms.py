@@ -36,12 +36,31 @@ class Ellipsoid:
     center: np.ndarray  # LPS mm
     axes: np.ndarray  # semi-axes along L, P, S in mm
 
-    def distance(self, points_lps: np.ndarray) -> np.ndarray:
-        """First-order signed distance in mm (negative inside); exact on the surface, good within a few mm."""
-        q = (np.asarray(points_lps, float) - self.center) / self.axes
-        rho = np.sqrt(np.einsum("...i,...i->...", q, q))
-        grad = q / (self.axes * np.maximum(rho, 1e-12)[..., None])
-        return (rho - 1.0) / np.maximum(np.linalg.norm(grad, axis=-1), 1e-12)
+    def distance(self, points_lps: np.ndarray, *, band: float = 8.0) -> np.ndarray:
+        """Signed distance in mm (negative inside): exact (closest point by bisection) within `band` mm of the
+        surface, first order farther away, where only its sign matters."""
+        p = np.asarray(points_lps, float) - self.center
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 3)
+        a2 = self.axes**2
+        q = p / self.axes
+        rho = np.sqrt(np.einsum("ij,ij->i", q, q))
+        grad = q / (self.axes * np.maximum(rho, 1e-12)[:, None])
+        d = (rho - 1.0) / np.maximum(np.linalg.norm(grad, axis=1), 1e-12)
+        near = np.abs(d) < band
+        pn = p[near]
+        # Closest point x = a^2 p / (a^2 + t) with sum((a p / (a^2 + t))^2) = 1; f(t) decreases on t > -min(a^2).
+        lo = np.full(len(pn), -a2.min() * (1 - 1e-12))
+        hi = np.full(len(pn), np.linalg.norm(pn, axis=1) * self.axes.max() + 1e-9)
+        for _ in range(80):
+            t = 0.5 * (lo + hi)
+            f = np.sum((self.axes * pn / (a2 + t[:, None])) ** 2, axis=1) - 1.0
+            lo = np.where(f > 0, t, lo)
+            hi = np.where(f > 0, hi, t)
+        t = 0.5 * (lo + hi)
+        closest = a2 * pn / (a2 + t[:, None])
+        d[near] = np.sign(t) * np.linalg.norm(pn - closest, axis=1)
+        return d.reshape(shape)
 
 
 @dataclass(frozen=True)
@@ -72,9 +91,9 @@ def head_phantom(
     """Build the phantom on an (optionally oblique, anisotropic) grid; `scale` shrinks it for fast tests."""
     centre = np.array([10.0, -20.0, 300.0])
     skin = Ellipsoid(centre, np.array([62.0, 75.0, 80.0]) * scale)
-    skull_outer = Ellipsoid(centre + np.array([0, 0, 16.0]) * scale, np.array([54.0, 66.0, 56.0]) * scale)
+    skull_outer = Ellipsoid(centre + np.array([0, 0, 20.0]) * scale, np.array([52.0, 62.0, 52.0]) * scale)
     skull_inner = Ellipsoid(skull_outer.center, skull_outer.axes - 7.0 * scale)
-    jaw_outer = Ellipsoid(centre + np.array([0, -25.0, -62.0]) * scale, np.array([40.0, 22.0, 12.0]) * scale)
+    jaw_outer = Ellipsoid(centre + np.array([0, -25.0, -52.0]) * scale, np.array([34.0, 20.0, 14.0]) * scale)
     jaw_inner = Ellipsoid(jaw_outer.center, jaw_outer.axes - 5.0 * scale)
 
     spacing_arr = np.asarray(spacing, float)
@@ -88,7 +107,8 @@ def head_phantom(
     kk, jj, ii = np.meshgrid(np.arange(n[2]), np.arange(n[1]), np.arange(n[0]), indexing="ij")
     ijk = np.stack([ii, jj, kk], axis=-1).astype(float)
     pts = vol_geom.index_to_lps(ijk.reshape(-1, 3)).reshape(ijk.shape)
-    w = float(spacing_arr.max())
+    # Ramps two voxels wide: both ends of every grid edge that crosses a boundary lie on the linear part.
+    w = 2.0 * float(spacing_arr.max())
 
     values = air_hu + (SOFT_HU - air_hu) * _ramp(skin.distance(pts), w)
     for outer, inner in ((skull_outer, skull_inner), (jaw_outer, jaw_inner)):
@@ -103,8 +123,9 @@ def head_phantom(
         rng = np.random.default_rng(7)
         for _ in range(6):
             c = centre + rng.uniform(-0.5, 0.5, 3) * skin.axes
-            if skull_outer.distance(c[None])[0] < 4.0 * scale and skull_inner.distance(c[None])[0] > -4 * scale:
-                continue  # keep specks off the shell
+            bones = (skull_outer, skull_inner, jaw_outer, jaw_inner)
+            if min(abs(e.distance(c[None])[0]) for e in bones) < 10.0 * scale:
+                continue  # keep specks clear of the bone surfaces
             if skin.distance(c[None])[0] > -6 * scale:
                 continue  # specks sit inside the head, as bone fragments or calcifications would
             speck = _ramp(np.linalg.norm(pts - c, axis=-1) - 2.5 * scale, w)

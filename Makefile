@@ -1,0 +1,48 @@
+# facerecon: the two Quick-start commands are `make demo` and `make test` (see README.md).
+# Both set everything up first: the Debian packages for headless rendering (installed when run as root,
+# otherwise named), then a virtual environment in .venv with facerecon installed (non-editable).
+
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+OUT ?= out/demo
+APT_PACKAGES := python3-venv libglib2.0-0 libegl1 libgl1 libx11-6 libdbus-1-3 libfontconfig1 libfreetype6 \
+  libxkbcommon0 xvfb xauth libxcb-cursor0 libxcb-icccm4 libxcb-image0 libxcb-keysyms1 libxcb-render-util0 \
+  libxcb-render0 libxcb-shape0 libxcb-util1 libxcb-xkb1 libxkbcommon-x11-0
+
+.PHONY: setup system-packages venv demo test lint bench clean
+
+setup: system-packages venv
+
+system-packages:
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q 'ok installed' || echo $$p; done); \
+	if [ -z "$$missing" ]; then echo "system packages: all present"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing system packages: $$missing"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
+	else echo "missing system packages; run as root: apt-get install -y --no-install-recommends $$missing"; exit 1; fi
+
+$(BIN)/python:
+	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "facerecon needs Python >= 3.11"'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+
+venv: $(BIN)/python
+	$(BIN)/python -m pip install -q ".[test,compressed]"
+	$(BIN)/python -m pip install -q --no-deps --force-reinstall .
+
+demo: setup
+	$(BIN)/facerecon demo --out $(OUT)
+
+lint: setup
+	$(BIN)/ruff check app volume fitting tests
+	$(BIN)/lint-imports
+
+test: setup lint
+	QT_API=pyqt6 $(BIN)/python -m pytest
+
+bench: setup
+	$(BIN)/facerecon bench --json out/bench.json
+
+clean:
+	rm -rf $(VENV) out build *.egg-info

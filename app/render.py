@@ -1,0 +1,88 @@
+"""Off-screen renders for reports and previews (pyvista / VTK through Mesa's software GL)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from facerecon.volume.mesh import Mesh, atomic_write_bytes
+
+SKIN_RGB = (0.93, 0.76, 0.65)
+BONE_RGB = (0.95, 0.92, 0.82)
+
+#: Camera directions in LPS for the standard anatomical views: (from where the camera looks, view up).
+VIEWS = {
+    "front": (np.array([0.0, -1.0, 0.0]), (0.0, 0.0, 1.0)),  # from anterior (-P)
+    "left": (np.array([1.0, 0.0, 0.0]), (0.0, 0.0, 1.0)),  # from the patient's left (+L)
+    "oblique": (np.array([0.6, -0.8, 0.15]), (0.0, 0.0, 1.0)),
+}
+
+
+def to_pyvista(mesh: Mesh):
+    import pyvista as pv
+
+    faces = np.hstack([np.full((mesh.n_triangles, 1), 3, np.int64), mesh.faces]).ravel()
+    return pv.PolyData(mesh.vertices, faces)
+
+
+def _plotter(shape: tuple[int, int], window_size: tuple[int, int]):
+    os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
+    import pyvista as pv
+
+    pv.OFF_SCREEN = True
+    return pv.Plotter(off_screen=True, shape=shape, window_size=list(window_size), border=False)
+
+
+def _set_view(plotter, centre: np.ndarray, radius: float, view: str) -> None:
+    direction, up = VIEWS[view]
+    direction = direction / np.linalg.norm(direction)
+    plotter.camera.focal_point = centre.tolist()
+    plotter.camera.position = (centre + direction * radius * 3.2).tolist()
+    plotter.camera.up = up
+    plotter.camera.view_angle = 30.0
+    plotter.reset_camera_clipping_range()
+
+
+def render_skull_in_skin(
+    skin: Mesh, skull: Mesh, path: str | Path, *, title: str = "", window_size=(1400, 760), skin_opacity=0.35
+) -> Path:
+    """Front and left views of the skull inside a translucent skin, written atomically as PNG."""
+    path = Path(path)
+    plotter = _plotter((1, 2), window_size)
+    try:
+        skin_pv, skull_pv = to_pyvista(skin), to_pyvista(skull)
+        lo, hi = skin.vertices.min(0), skin.vertices.max(0)
+        centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+        for col, view in enumerate(("front", "left")):
+            plotter.subplot(0, col)
+            plotter.set_background("#1d232b")
+            plotter.add_mesh(skull_pv, color=BONE_RGB, smooth_shading=True, specular=0.2)
+            plotter.add_mesh(skin_pv, color=SKIN_RGB, opacity=skin_opacity, smooth_shading=True)
+            label = {"front": "front (anterior)", "left": "left side"}[view]
+            plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
+            _set_view(plotter, centre, radius, view)
+        image = plotter.screenshot(return_img=True)
+    finally:
+        plotter.close()
+    _write_png(image, path)
+    return path
+
+
+def _write_png(image: np.ndarray, path: Path) -> None:
+    from vtkmodules.util import numpy_support
+    from vtkmodules.vtkCommonDataModel import vtkImageData
+    from vtkmodules.vtkIOImage import vtkPNGWriter
+
+    h, w = image.shape[:2]
+    data = vtkImageData()
+    data.SetDimensions(w, h, 1)
+    arr = numpy_support.numpy_to_vtk(np.ascontiguousarray(image[::-1]).reshape(-1, image.shape[2]), deep=True)
+    data.GetPointData().SetScalars(arr)
+    writer = vtkPNGWriter()
+    writer.SetInputData(data)
+    writer.WriteToMemoryOn()
+    writer.Write()
+    png = numpy_support.vtk_to_numpy(writer.GetResult()).tobytes()
+    atomic_write_bytes(path, [png])

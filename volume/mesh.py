@@ -1,0 +1,208 @@
+"""Triangle meshes in the core: (V, 3) LPS mm vertices and (F, 3) faces, with binary PLY input/output."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from .errors import VolumeError
+
+
+@dataclass(eq=False)
+class Mesh:
+    """A triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) ndarray of float64
+        Positions in LPS mm (the CT's patient frame).
+    faces : (F, 3) ndarray of int64
+        Counter-clockwise seen from outside, so face normals point outwards.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int64).reshape(-1, 3)
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= len(self.vertices)):
+            raise ValueError(f"`faces` index vertices 0..{len(self.vertices) - 1}, got {self.faces.max()}")
+
+    @property
+    def n_triangles(self) -> int:
+        return int(self.faces.shape[0])
+
+    def face_normals(self, *, unit: bool = True) -> np.ndarray:
+        """(F, 3) face normals (area-weighted, i.e. twice the area, when `unit` is false)."""
+        v = self.vertices
+        n = np.cross(v[self.faces[:, 1]] - v[self.faces[:, 0]], v[self.faces[:, 2]] - v[self.faces[:, 0]])
+        if unit:
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return n
+
+    def vertex_normals(self) -> np.ndarray:
+        """(V, 3) unit vertex normals: area-weighted mean of the adjacent face normals."""
+        fn = self.face_normals(unit=False)
+        vn = np.zeros_like(self.vertices)
+        for c in range(3):
+            np.add.at(vn, self.faces[:, c], fn)
+        return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+
+    def area(self) -> float:
+        """Surface area in mm²."""
+        return float(0.5 * np.linalg.norm(self.face_normals(unit=False), axis=1).sum())
+
+    def face_regions(self) -> np.ndarray:
+        """(F,) connected-piece id per triangle (pieces share vertices), 0 = largest by triangle count."""
+        if self.n_triangles == 0:
+            return np.zeros(0, np.int64)
+        f = self.faces
+        rows = np.concatenate([f[:, 0], f[:, 1]])
+        cols = np.concatenate([f[:, 1], f[:, 2]])
+        graph = sparse.coo_matrix((np.ones(rows.size, np.int8), (rows, cols)), shape=(len(self.vertices),) * 2)
+        _, vertex_label = csgraph.connected_components(graph, directed=False)
+        face_label = vertex_label[f[:, 0]]
+        sizes = np.bincount(face_label)
+        rank = np.empty_like(sizes)
+        rank[np.argsort(-sizes, kind="stable")] = np.arange(sizes.size)
+        return rank[face_label]
+
+    def submesh(self, face_mask: np.ndarray) -> Mesh:
+        """The triangles selected by `face_mask` (bool (F,)) with unused vertices dropped."""
+        faces = self.faces[face_mask]
+        used = np.unique(faces)
+        remap = np.full(len(self.vertices), -1, np.int64)
+        remap[used] = np.arange(used.size)
+        return Mesh(self.vertices[used], remap[faces], dict(self.info))
+
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}  # fmt: skip
+
+
+def atomic_write_bytes(path: str | Path, chunks: list[bytes]) -> None:
+    """Write `chunks` to `path` through a temporary file in the same folder and an atomic rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            for chunk in chunks:
+                fh.write(chunk)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_ply(
+    mesh: Mesh,
+    path: str | Path,
+    *,
+    comments: list[str] | tuple[str, ...] = (),
+    vertex_scalars: dict[str, np.ndarray] | None = None,
+    vertex_colors: np.ndarray | None = None,
+) -> None:
+    """Write a binary little-endian PLY with float32 positions and normals (LPS mm, stated in a comment).
+
+    `vertex_scalars` adds float32 per-vertex properties; `vertex_colors` a (V, 3) uint8 ``red green blue``.
+    """
+    normals = mesh.vertex_normals().astype(np.float32)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    scalars = dict(vertex_scalars or {})
+    fields += [(name, "<f4") for name in scalars]
+    if vertex_colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vert = np.empty(len(mesh.vertices), dtype=fields)
+    for c, name in enumerate("xyz"):
+        vert[name] = mesh.vertices[:, c]
+        vert["n" + name] = normals[:, c]
+    for name, values in scalars.items():
+        vert[name] = values
+    if vertex_colors is not None:
+        for c, name in enumerate(("red", "green", "blue")):
+            vert[name] = vertex_colors[:, c]
+    face = np.empty(mesh.n_triangles, dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    face["n"] = 3
+    face["idx"] = mesh.faces
+    lines = ["ply", "format binary_little_endian 1.0", "comment frame LPS, units mm"]
+    lines += [f"comment {c}".replace("\n", " ") for c in comments]
+    lines.append(f"element vertex {len(vert)}")
+    lines += [f"property {'uchar' if dt == 'u1' else 'float'} {name}" for name, dt in fields]
+    lines += [f"element face {len(face)}", "property list uchar int vertex_indices", "end_header"]
+    header = ("\n".join(lines) + "\n").encode("ascii")
+    atomic_write_bytes(path, [header, vert.tobytes(), face.tobytes()])
+
+
+def read_ply(path: str | Path) -> Mesh:
+    """Read a binary little-endian or ASCII triangle PLY (as written by :func:`write_ply`, MeshLab, VTK)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise VolumeError(path, f"cannot read mesh: {exc.strerror}") from None
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise VolumeError(path, "not a PLY file (no 'ply' magic or no end_header)")
+    body_start = data.index(b"\n", end) + 1
+    header = data[:end].decode("ascii", "replace").splitlines()
+    fmt, elements = None, []
+    for line in header:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format":
+            fmt = tok[1]
+        elif tok[0] == "element":
+            elements.append([tok[1], int(tok[2]), []])
+        elif tok[0] == "property" and elements:
+            elements[-1][2].append(tok[1:])
+    if fmt not in ("binary_little_endian", "ascii"):
+        raise VolumeError(path, f"PLY format {fmt!r} is not supported (binary_little_endian or ascii)")
+    vertices = faces = None
+    try:
+        if fmt == "ascii":
+            rows = data[body_start:].decode("ascii").split("\n")
+            pos = 0
+            for name, count, props in elements:
+                block = rows[pos : pos + count]
+                pos += count
+                if name == "vertex":
+                    names = [p[-1] for p in props]
+                    arr = np.array([r.split() for r in block], dtype=float)
+                    vertices = arr[:, [names.index(c) for c in "xyz"]]
+                elif name == "face":
+                    faces = np.array([r.split()[1:4] for r in block], dtype=np.int64)
+        else:
+            offset = body_start
+            for name, count, props in elements:
+                if props and props[0][0] == "list":
+                    cnt_t, idx_t = _PLY_TYPES[props[0][1]], _PLY_TYPES[props[0][2]]
+                    dt = np.dtype([("n", cnt_t), ("idx", "<" + idx_t, (3,))])
+                    arr = np.frombuffer(data, dtype=dt, count=count, offset=offset)
+                    if count and np.any(arr["n"] != 3):
+                        raise VolumeError(path, "PLY faces must all be triangles")
+                    if name == "face":
+                        faces = arr["idx"].astype(np.int64)
+                else:
+                    dt = np.dtype([(p[-1], "<" + _PLY_TYPES[p[0]]) for p in props])
+                    arr = np.frombuffer(data, dtype=dt, count=count, offset=offset)
+                    if name == "vertex":
+                        vertices = np.stack([arr[c] for c in "xyz"], axis=1).astype(np.float64)
+                offset += dt.itemsize * count
+    except (ValueError, KeyError, IndexError) as exc:
+        raise VolumeError(path, f"truncated or malformed PLY ({exc})") from None
+    if vertices is None or faces is None:
+        raise VolumeError(path, "PLY has no vertex or face element")
+    return Mesh(vertices, faces)

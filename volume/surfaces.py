@@ -1,0 +1,358 @@
+"""Skin and skull surfaces from a CT: thresholds from the histogram, flying edges, pieces, decimation.
+
+Isosurfaces are computed in index space (VTK filters ignore direction cosines) and mapped to LPS mm through
+the volume's affine, then oriented so that normals point outwards (towards lower HU).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from . import _vtk
+from .errors import SurfaceError
+from .io import Progress
+from .mesh import Mesh
+from .model import Volume
+
+#: Bone level as a fraction of the soft-tissue/air gap above the soft-tissue mode. On a calibrated scanner the
+#: gap is ~1000 HU and this gives ~+400 HU, the usual level for skulls that keeps thin orbital and nasal bone
+#: (domain notes §4: +200..+400 HU). Expressing it through the gap scales it with a linearly mis-calibrated series.
+BONE_FRACTION_OF_GAP = 0.36
+
+DEFAULT_TARGET_TRIANGLES = 200_000
+DEFAULT_MIN_PIECE_FRACTION = 0.05
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Iso-levels for skin and bone, in the volume's units, with how they were found."""
+
+    skin: float
+    bone: float
+    air_mode: float | None
+    soft_mode: float | None
+    skin_method: str
+    bone_method: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "skin_hu": round(float(self.skin), 2),
+            "bone_hu": round(float(self.bone), 2),
+            "air_mode_hu": None if self.air_mode is None else round(float(self.air_mode), 2),
+            "soft_tissue_mode_hu": None if self.soft_mode is None else round(float(self.soft_mode), 2),
+            "skin_method": self.skin_method,
+            "bone_method": self.bone_method,
+        }
+
+
+def _otsu(values: np.ndarray) -> float:
+    hist, edges = np.histogram(values, bins=1024)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    w0 = np.cumsum(hist).astype(float)
+    w1 = w0[-1] - w0
+    m = np.cumsum(hist * centres)
+    mu0 = m / np.maximum(w0, 1)
+    mu1 = (m[-1] - m) / np.maximum(w1, 1)
+    between = w0 * w1 * (mu0 - mu1) ** 2
+    return float(centres[int(np.argmax(between[:-1]))])
+
+
+def histogram_modes(volume: Volume, *, max_samples: int = 4_000_000) -> tuple[float, float]:
+    """Air and soft-tissue modes of the volume's histogram.
+
+    The voxels are split into air and tissue by Otsu's threshold. Voxels at the exact minimum value are left
+    out when that value is an isolated spike with real air above it (scanners pad outside the field of view
+    with one value, e.g. -2000 or -3024). Air is the median of the voxels below the split; soft tissue is the highest peak of
+    the smoothed histogram above it (brain and muscle outweigh fat in a head CT).
+
+    Returns
+    -------
+    air_mode, soft_mode : float
+        In the volume's units.
+    """
+    step = max(1, int(np.ceil((volume.hu.size / max_samples) ** (1 / 3))))
+    sample = volume.hu[::step, ::step, ::step].astype(np.float32).ravel()
+    lowest = sample.min()
+    if np.ptp(sample) == 0:
+        raise SurfaceError(f"{volume.meta.get('source', 'volume')}: every voxel has the same value {lowest}")
+    split = _otsu(sample)
+    # Padding: one value far below everything else (e.g. -3024 around -1000 air). Drop it when almost nothing
+    # lies just above it and a real air population remains below the split without it.
+    at_lowest = np.count_nonzero(sample == lowest)
+    rest = sample[sample > lowest]
+    if rest.size and np.ptp(rest) > 0:
+        rest_split = _otsu(rest)
+        window = lowest + 0.05 * (rest_split - lowest)
+        isolated = np.count_nonzero(rest <= window) < 0.01 * at_lowest
+        if isolated and np.count_nonzero(rest < rest_split) >= 0.25 * at_lowest:
+            sample, split = rest, rest_split
+    below, above = sample[sample < split], sample[sample >= split]
+    if below.size == 0 or above.size == 0:
+        raise SurfaceError("the histogram has no air/tissue split; set --skin-hu and --bone-hu")
+    air = float(np.median(below))
+    hi = float(np.percentile(above, 99.5))
+    bins = max(64, int(min(1024, (hi - split) / max(1.0, (hi - split) / 1024))))
+    hist, edges = np.histogram(above, bins=bins, range=(split, hi))
+    smooth = ndimage.gaussian_filter1d(hist.astype(float), sigma=max(1.0, bins / 256))
+    peak = int(np.argmax(smooth))
+    soft = float(0.5 * (edges[peak] + edges[peak + 1]))
+    return air, soft
+
+
+def choose_thresholds(volume: Volume, *, skin_hu: float | None = None, bone_hu: float | None = None) -> Thresholds:
+    """Skin and bone iso-levels from the air and soft-tissue modes, unless given.
+
+    skin = midway between the air and soft-tissue modes; bone = soft + 0.36 × (soft − air), about +400 HU on a
+    calibrated scanner. Both follow the scanner's own scale, so a series whose air reads −500 still works.
+    """
+    air = soft = None
+    if skin_hu is None or bone_hu is None:
+        air, soft = histogram_modes(volume)
+        if soft - air <= 0:
+            raise SurfaceError(f"histogram modes air {air:.0f} and soft tissue {soft:.0f} are not ordered")
+    if skin_hu is None:
+        skin = 0.5 * (air + soft)
+        skin_method = f"histogram: midway between air mode {air:.0f} and soft-tissue mode {soft:.0f}"
+    else:
+        skin, skin_method = float(skin_hu), "given (--skin-hu)"
+    if bone_hu is None:
+        bone = soft + BONE_FRACTION_OF_GAP * (soft - air)
+        bone_method = (
+            f"histogram: soft-tissue mode {soft:.0f} + {BONE_FRACTION_OF_GAP} x (soft - air gap {soft - air:.0f})"
+        )
+    else:
+        bone, bone_method = float(bone_hu), "given (--bone-hu)"
+    if bone <= skin:
+        raise SurfaceError(f"bone level {bone:.0f} must lie above skin level {skin:.0f}")
+    return Thresholds(skin, bone, air, soft, skin_method, bone_method)
+
+
+def isosurface(volume: Volume, level: float) -> Mesh:
+    """Flying-edges isosurface at `level`, vertices in LPS mm, normals pointing to lower values."""
+    lo, hi = float(volume.hu.min()), float(volume.hu.max())
+    if not lo < level < hi:
+        raise SurfaceError(f"iso-level {level:.1f} lies outside the data range [{lo:.0f}, {hi:.0f}]")
+    verts_ijk, faces = _vtk.flying_edges(volume.hu, level)
+    if faces.size == 0:
+        raise SurfaceError(f"no surface at iso-level {level:.1f}")
+    mesh = Mesh(volume.index_to_lps(verts_ijk), faces)
+    return orient_outward(mesh, volume)
+
+
+def outward_fraction(mesh: Mesh, volume: Volume, *, samples: int = 4000, seed: int = 0) -> float:
+    """Fraction of sampled triangles whose normal points towards lower values of `volume`."""
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(mesh.n_triangles, size=min(samples, mesh.n_triangles), replace=False)
+    tri = mesh.vertices[mesh.faces[idx]]
+    centre = tri.mean(axis=1)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    delta = 0.5 * float(volume.spacing.min())
+
+    def value_at(points: np.ndarray) -> np.ndarray:
+        ijk = volume.lps_to_index(points)
+        return ndimage.map_coordinates(volume.hu, ijk[:, ::-1].T, order=1, mode="nearest")
+
+    outside, inside = value_at(centre + delta * normal), value_at(centre - delta * normal)
+    decided = outside != inside
+    if not np.any(decided):
+        return 1.0
+    return float(np.mean(outside[decided] < inside[decided]))
+
+
+def orient_outward(mesh: Mesh, volume: Volume) -> Mesh:
+    """Flip every face if most normals point into the material (isosurface orientation is global)."""
+    if outward_fraction(mesh, volume) < 0.5:
+        mesh = Mesh(mesh.vertices, mesh.faces[:, ::-1], dict(mesh.info))
+    return mesh
+
+
+def decimate(mesh: Mesh, target_triangles: int) -> Mesh:
+    """Quadric-error decimation (fast-simplification) to about `target_triangles`; no-op if already smaller."""
+    if target_triangles <= 0:
+        raise ValueError(f"`target_triangles` must be positive, got {target_triangles}")
+    if mesh.n_triangles <= target_triangles:
+        return mesh
+    import fast_simplification
+
+    reduction = 1.0 - target_triangles / mesh.n_triangles
+    verts, faces = fast_simplification.simplify(
+        mesh.vertices.astype(np.float32), mesh.faces.astype(np.int32), target_reduction=reduction
+    )
+    return Mesh(verts.astype(np.float64), faces.astype(np.int64), dict(mesh.info))
+
+
+def smooth(mesh: Mesh, *, iterations: int, passband: float = 0.1) -> Mesh:
+    """Windowed-sinc smoothing (shrink-free); `iterations` 0 leaves the mesh as it is."""
+    if iterations < 0:
+        raise ValueError(f"`iterations` must be >= 0, got {iterations}")
+    if iterations == 0:
+        return mesh
+    return Mesh(_vtk.windowed_sinc_smooth(mesh.vertices, mesh.faces, iterations=iterations, passband=passband),
+                mesh.faces, dict(mesh.info))  # fmt: skip
+
+
+def _pieces_summary(mesh: Mesh, regions: np.ndarray, keep: np.ndarray) -> list[dict[str, Any]]:
+    out = []
+    counts = np.bincount(regions)
+    for r in np.argsort(-counts)[:12]:
+        pts = mesh.vertices[np.unique(mesh.faces[regions == r])]
+        out.append({
+            "triangles": int(counts[r]),
+            "centroid_lps_mm": pts.mean(0).round(1).tolist(),
+            "extent_mm": np.ptp(pts, axis=0).round(1).tolist(),
+            "kept": bool(keep[r]),
+        })  # fmt: skip
+    return out
+
+
+def piece_volumes(mesh: Mesh, regions: np.ndarray) -> np.ndarray:
+    """Volume (mm³) enclosed by each piece, by the divergence theorem about the piece's own centroid.
+
+    A closed surface gets its true volume; a surface cut open by the edge of the field of view (the skin at the
+    neck) nearly so; an open sheet such as one face of a scanner table gets almost nothing, whatever its area.
+    """
+    tri = mesh.vertices[mesh.faces]
+    n = regions.max() + 1
+    weights = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    centre = np.stack([np.bincount(regions, weights * tri[:, :, c].mean(1), n) for c in range(3)], axis=1)
+    centre /= np.maximum(np.bincount(regions, weights, n), 1e-300)[:, None]
+    rel = tri - centre[regions][:, None, :]
+    signed = np.einsum("ij,ij->i", rel[:, 0], np.cross(rel[:, 1], rel[:, 2])) / 6.0
+    return np.abs(np.bincount(regions, signed, n))
+
+
+def keep_largest(mesh: Mesh) -> tuple[Mesh, dict[str, Any]]:
+    """The piece enclosing the most volume: the outer skin, without scanner table, loose wires or noise."""
+    regions = mesh.face_regions()
+    volumes = piece_volumes(mesh, regions)
+    best = int(np.argmax(volumes))
+    keep = np.zeros(regions.max() + 1, bool)
+    keep[best] = True
+    info = {
+        "pieces_found": int(keep.size),
+        "pieces_kept": 1,
+        "kept_by": "largest enclosed volume",
+        "kept_volume_ml": round(float(volumes[best]) / 1000.0, 1),
+        "pieces": _pieces_summary(mesh, regions, keep),
+    }
+    return mesh.submesh(regions == best), info
+
+
+def keep_large_pieces(mesh: Mesh, *, min_fraction: float) -> tuple[Mesh, dict[str, Any]]:
+    """Pieces with at least `min_fraction` of the largest piece's triangles (cranium, a separate mandible)."""
+    regions = mesh.face_regions()
+    counts = np.bincount(regions)
+    keep = counts >= min_fraction * counts[0]
+    info = {
+        "pieces_found": int(counts.size),
+        "pieces_kept": int(keep.sum()),
+        "min_piece_fraction": min_fraction,
+        "pieces": _pieces_summary(mesh, regions, keep),
+    }
+    return mesh.submesh(keep[regions]), info
+
+
+@dataclass
+class Surfaces:
+    """Result of :func:`extract_surfaces`."""
+
+    skin: Mesh
+    skull: Mesh
+    thresholds: Thresholds
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def extract_surfaces(
+    volume: Volume,
+    *,
+    skin_hu: float | None = None,
+    bone_hu: float | None = None,
+    target_triangles: int = DEFAULT_TARGET_TRIANGLES,
+    smooth_iterations: int = 0,
+    min_piece_fraction: float = DEFAULT_MIN_PIECE_FRACTION,
+    progress: Progress | None = None,
+) -> Surfaces:
+    """Skin (outer surface, one piece) and skull (cranium and mandible, debris dropped) of a head CT.
+
+    Parameters
+    ----------
+    volume : Volume
+        The CT.
+    skin_hu, bone_hu : float, optional
+        Iso-levels; chosen from the histogram by :func:`choose_thresholds` when omitted.
+    target_triangles : int
+        Each surface is decimated to about this many triangles (the paper used 50-250k).
+    smooth_iterations : int
+        Windowed-sinc iterations after decimation; 0 (default) keeps the surface as extracted.
+    min_piece_fraction : float
+        Skull pieces smaller than this fraction of the largest are dropped as debris.
+
+    Raises
+    ------
+    SurfaceError
+        When a level lies outside the data or yields no surface.
+    """
+    def report(fraction: float, message: str) -> None:
+        if progress is not None:
+            progress(fraction, message)
+
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        timings[name] = round(now - t, 4)
+        t = now
+
+    report(0.0, "choosing thresholds")
+    thresholds = choose_thresholds(volume, skin_hu=skin_hu, bone_hu=bone_hu)
+    lap("thresholds")
+    info: dict[str, Any] = {}
+    results = {}
+    for n, (name, level) in enumerate((("skin", thresholds.skin), ("skull", thresholds.bone))):
+        base = 0.05 + 0.45 * n
+        report(base, f"{name}: isosurface at {level:.0f}")
+        raw = isosurface(volume, level)
+        lap(f"{name}_isosurface")
+        report(base + 0.1, f"{name}: connected pieces")
+        if name == "skin":
+            piece, pieces = keep_largest(raw)
+        else:
+            piece, pieces = keep_large_pieces(raw, min_fraction=min_piece_fraction)
+        lap(f"{name}_pieces")
+        report(base + 0.2, f"{name}: decimating {piece.n_triangles:,} triangles to {target_triangles:,}")
+        small = decimate(piece, target_triangles)
+        lap(f"{name}_decimate")
+        if smooth_iterations:
+            report(base + 0.35, f"{name}: smoothing")
+            small = smooth(small, iterations=smooth_iterations)
+            lap(f"{name}_smooth")
+        small = orient_outward(small, volume)
+        info[name] = {
+            "level": round(float(level), 2),
+            "triangles_isosurface": raw.n_triangles,
+            "triangles_piece": piece.n_triangles,
+            "triangles": small.n_triangles,
+            "vertices": len(small.vertices),
+            "area_mm2": round(small.area(), 1),
+            "outward_normal_fraction": round(outward_fraction(small, volume), 4),
+            **pieces,
+        }
+        lap(f"{name}_orient")
+        results[name] = small
+    report(1.0, "surfaces done")
+    info["timings_s"] = timings
+    info["parameters"] = {
+        "target_triangles": target_triangles,
+        "smooth_iterations": smooth_iterations,
+        "min_piece_fraction": min_piece_fraction,
+        "bone_fraction_of_gap": BONE_FRACTION_OF_GAP,
+    }
+    return Surfaces(results["skin"], results["skull"], thresholds, info)
