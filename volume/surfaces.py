@@ -197,15 +197,16 @@ def smooth(mesh: Mesh, *, iterations: int, passband: float = 0.1) -> Mesh:
                 mesh.faces, dict(mesh.info))  # fmt: skip
 
 
-def _pieces_summary(mesh: Mesh, regions: np.ndarray, keep: np.ndarray) -> list[dict[str, Any]]:
-    out = []
+def _pieces_summary(mesh: Mesh, regions: np.ndarray, keep: np.ndarray, *, top: int = 12) -> list[dict[str, Any]]:
+    """Triangles, centroid, extent and fate of the largest pieces (by triangle count)."""
     counts = np.bincount(regions)
-    for r in np.argsort(-counts)[:12]:
-        pts = mesh.vertices[np.unique(mesh.faces[regions == r])]
+    ids = np.argsort(-counts, kind="stable")[:top]
+    out = []
+    for r, piece in zip(ids, _split_pieces(mesh, regions, ids), strict=True):
         out.append({
             "triangles": int(counts[r]),
-            "centroid_lps_mm": pts.mean(0).round(1).tolist(),
-            "extent_mm": np.ptp(pts, axis=0).round(1).tolist(),
+            "centroid_lps_mm": piece.vertices.mean(0).round(1).tolist(),
+            "extent_mm": np.ptp(piece.vertices, axis=0).round(1).tolist(),
             "kept": bool(keep[r]),
         })  # fmt: skip
     return out
@@ -244,8 +245,11 @@ def keep_largest(mesh: Mesh) -> tuple[Mesh, dict[str, Any]]:
     return mesh.submesh(regions == best), info
 
 
-def keep_large_pieces(mesh: Mesh, *, min_fraction: float) -> tuple[Mesh, dict[str, Any]]:
-    """Pieces with at least `min_fraction` of the largest piece's triangles (cranium, a separate mandible)."""
+def keep_large_pieces(mesh: Mesh, *, min_fraction: float) -> tuple[Mesh, dict[str, Any], list[Mesh]]:
+    """Pieces with at least `min_fraction` of the largest piece's triangles (cranium, a separate mandible).
+
+    Returns the kept mesh, a summary, and the dropped pieces (largest first, at most 50) for later use.
+    """
     regions = mesh.face_regions()
     counts = np.bincount(regions)
     keep = counts >= min_fraction * counts[0]
@@ -255,7 +259,69 @@ def keep_large_pieces(mesh: Mesh, *, min_fraction: float) -> tuple[Mesh, dict[st
         "min_piece_fraction": min_fraction,
         "pieces": _pieces_summary(mesh, regions, keep),
     }
-    return mesh.submesh(keep[regions]), info
+    return mesh.submesh(keep[regions]), info, _split_pieces(mesh, regions, np.flatnonzero(~keep)[:50])
+
+
+def _split_pieces(mesh: Mesh, regions: np.ndarray, wanted: np.ndarray) -> list[Mesh]:
+    """Sub-meshes of the pieces `wanted` (ids), in one pass over the faces."""
+    order = np.argsort(regions, kind="stable")
+    starts = np.searchsorted(regions[order], wanted)
+    ends = np.searchsorted(regions[order], wanted, side="right")
+    out = []
+    for a, b in zip(starts, ends, strict=True):
+        faces = mesh.faces[order[a:b]]
+        used, inverse = np.unique(faces, return_inverse=True)
+        out.append(Mesh(mesh.vertices[used], inverse.reshape(-1, 3)))
+    return out
+
+
+def inpaint_foreign_objects(
+    volume: Volume, pieces: list[Mesh], *, skin_level: float, radius_mm: float = 3.0, min_triangles: int = 200
+) -> tuple[Volume, dict[str, Any]]:
+    """Erase dense objects lying on the skin (wires, electrodes, pins) before the skin is extracted.
+
+    Each candidate is a bone-dense piece that is not part of the skull. Its voxels, grown by `radius_mm`, are
+    replaced by a normalised Gaussian average of the voxels around them when that region touches outside air
+    (values below `skin_level`); pieces deep inside the body (calcifications) are left alone. The skin then runs
+    smoothly beneath where the object lay, instead of bulging over it.
+    """
+    hu = None
+    changed, objects = 0, []
+    sigma = radius_mm / volume.spacing
+    margin = np.ceil(radius_mm / volume.spacing + 3 * sigma).astype(int) + 1
+    shape = np.array(volume.shape_ijk)
+    for piece in pieces:
+        if piece.n_triangles < min_triangles:
+            continue
+        ijk = np.rint(volume.lps_to_index(piece.vertices)).astype(int)
+        lo = np.maximum(ijk.min(0) - margin, 0)
+        hi = np.minimum(ijk.max(0) + margin + 1, shape)
+        box = (slice(lo[2], hi[2]), slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+        block = (volume.hu if hu is None else hu)[box].astype(np.float32)
+        seed = np.zeros(block.shape, bool)
+        local = np.clip(ijk - lo, 0, np.array(block.shape[::-1]) - 1)
+        seed[local[:, 2], local[:, 1], local[:, 0]] = True
+        grown = ndimage.distance_transform_edt(~seed, sampling=volume.spacing[::-1]) <= radius_mm
+        air_fraction = float(np.mean(block[grown] < skin_level))
+        if air_fraction < 0.05:
+            continue  # inside the body
+        keep = (~grown).astype(np.float32)
+        weight = ndimage.gaussian_filter(keep, sigma[::-1], mode="nearest")
+        total = ndimage.gaussian_filter(block * keep, sigma[::-1], mode="nearest")
+        fill = np.where(weight > 1e-3, total / np.maximum(weight, 1e-3), float(block.min()))
+        if hu is None:
+            hu = volume.hu.copy()
+        target = hu[box]
+        target[grown] = np.rint(fill[grown]).astype(hu.dtype) if np.issubdtype(hu.dtype, np.integer) else fill[grown]
+        changed += int(grown.sum())
+        objects.append({
+            "triangles": piece.n_triangles,
+            "centroid_lps_mm": piece.vertices.mean(0).round(1).tolist(),
+            "extent_mm": np.ptp(piece.vertices, axis=0).round(1).tolist(),
+            "air_fraction_around": round(air_fraction, 3),
+        })  # fmt: skip
+    info = {"objects_removed": len(objects), "voxels_replaced": changed, "radius_mm": radius_mm, "objects": objects}
+    return (volume if hu is None else volume.with_values(hu)), info
 
 
 @dataclass
@@ -276,6 +342,7 @@ def extract_surfaces(
     target_triangles: int = DEFAULT_TARGET_TRIANGLES,
     smooth_iterations: int = 0,
     min_piece_fraction: float = DEFAULT_MIN_PIECE_FRACTION,
+    remove_foreign_objects: bool = True,
     progress: Progress | None = None,
 ) -> Surfaces:
     """Skin (outer surface, one piece) and skull (cranium and mandible, debris dropped) of a head CT.
@@ -292,6 +359,9 @@ def extract_surfaces(
         Windowed-sinc iterations after decimation; 0 (default) keeps the surface as extracted.
     min_piece_fraction : float
         Skull pieces smaller than this fraction of the largest are dropped as debris.
+    remove_foreign_objects : bool
+        Erase dense non-skull objects touching the skin (wires, pins) before extracting the skin
+        (:func:`inpaint_foreign_objects`).
 
     Raises
     ------
@@ -316,16 +386,18 @@ def extract_surfaces(
     lap("thresholds")
     info: dict[str, Any] = {}
     results = {}
-    for n, (name, level) in enumerate((("skin", thresholds.skin), ("skull", thresholds.bone))):
+    # Skull first: its dropped dense pieces tell where wires or pins lie on the skin.
+    skin_volume = volume
+    for n, (name, level) in enumerate((("skull", thresholds.bone), ("skin", thresholds.skin))):
         base = 0.05 + 0.45 * n
         report(base, f"{name}: isosurface at {level:.0f}")
-        raw = isosurface(volume, level)
+        raw = isosurface(skin_volume if name == "skin" else volume, level)
         lap(f"{name}_isosurface")
         report(base + 0.1, f"{name}: connected pieces")
         if name == "skin":
             piece, pieces = keep_largest(raw)
         else:
-            piece, pieces = keep_large_pieces(raw, min_fraction=min_piece_fraction)
+            piece, pieces, dropped = keep_large_pieces(raw, min_fraction=min_piece_fraction)
         lap(f"{name}_pieces")
         report(base + 0.2, f"{name}: decimating {piece.n_triangles:,} triangles to {target_triangles:,}")
         small = decimate(piece, target_triangles)
@@ -347,12 +419,19 @@ def extract_surfaces(
         }
         lap(f"{name}_orient")
         results[name] = small
+        if name == "skull" and remove_foreign_objects:
+            report(base + 0.4, "erasing wires and pins on the skin")
+            skin_volume, info["foreign_objects"] = inpaint_foreign_objects(
+                volume, dropped, skin_level=thresholds.skin
+            )
+            lap("foreign_objects")
     report(1.0, "surfaces done")
     info["timings_s"] = timings
     info["parameters"] = {
         "target_triangles": target_triangles,
         "smooth_iterations": smooth_iterations,
         "min_piece_fraction": min_piece_fraction,
+        "remove_foreign_objects": remove_foreign_objects,
         "bone_fraction_of_gap": BONE_FRACTION_OF_GAP,
     }
     return Surfaces(results["skin"], results["skull"], thresholds, info)
