@@ -17,20 +17,31 @@ from facerecon.volume.mesh import atomic_write_bytes
 _PACKAGES = ("numpy", "scipy", "scikit-image", "pydicom", "vtk", "pyvista", "fast-simplification", "nibabel")
 
 
-def hash_input(path: str | Path, extra_files: list[str | Path] | tuple = ()) -> dict[str, Any]:
-    """SHA-256 over an input file, or over every file of a folder (sorted relative names and contents)."""
-    path = Path(path)
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    files += [Path(f) for f in extra_files if Path(f) not in files]
+def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
-    size = 0
-    for f in files:
-        digest.update(str(f.relative_to(path) if path.is_dir() else f.name).encode())
-        with f.open("rb") as fh:
-            while chunk := fh.read(1 << 22):
-                digest.update(chunk)
-                size += len(chunk)
-    return {"path": str(path.resolve()), "sha256": digest.hexdigest(), "files": len(files), "bytes": size}
+    with path.open("rb") as fh:
+        while chunk := fh.read(1 << 22):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def hash_input(path: str | Path, extra_files: list[str | Path] | tuple = ()) -> dict[str, Any]:
+    """SHA-256 of an input: a file's own digest (what `sha256sum` prints), or for a folder the digest of the
+    sorted lines ``<sha256>  <relative path>`` of all its files (what `sha256sum` over the tree prints, sorted).
+    Detached data files named by a header (`extra_files`) are listed with their own digests."""
+    path = Path(path)
+    record: dict[str, Any] = {"path": str(path.resolve())}
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.is_file())
+        lines = "".join(f"{sha256_file(f)}  {f.relative_to(path).as_posix()}\n" for f in files)
+        record.update(sha256=hashlib.sha256(lines.encode()).hexdigest(), method="sha256 of sorted per-file list",
+                      files=len(files), bytes=sum(f.stat().st_size for f in files))  # fmt: skip
+    else:
+        record.update(sha256=sha256_file(path), method="sha256 of the file", files=1, bytes=path.stat().st_size)
+    extra = [Path(f) for f in extra_files if Path(f) != path]
+    if extra:
+        record["data_files"] = [{"path": str(f), "sha256": sha256_file(f)} for f in extra]
+    return record
 
 
 def environment() -> dict[str, Any]:

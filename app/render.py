@@ -20,15 +20,23 @@ VIEWS = {
 }
 
 
-def to_pyvista(mesh: Mesh):
+def to_pyvista(mesh: Mesh, *, normals: bool = True):
+    """A pyvista PolyData of `mesh`, with our outward vertex normals active (so no renormalising filter runs)."""
     import pyvista as pv
 
     faces = np.hstack([np.full((mesh.n_triangles, 1), 3, np.int64), mesh.faces]).ravel()
-    return pv.PolyData(mesh.vertices, faces)
+    poly = pv.PolyData(mesh.vertices, faces)
+    if normals:
+        poly.point_data["Normals"] = mesh.vertex_normals()
+        poly.point_data.active_normals_name = "Normals"
+    return poly
 
 
 def _plotter(shape: tuple[int, int], window_size: tuple[int, int]):
     os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
+    if not os.environ.get("DISPLAY"):
+        # No X server: go straight to EGL (Mesa's software rasteriser) instead of failing over from X with a warning.
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     import pyvista as pv
 
     pv.OFF_SCREEN = True
@@ -58,8 +66,9 @@ def render_skull_in_skin(
         for col, view in enumerate(("front", "left")):
             plotter.subplot(0, col)
             plotter.set_background("#1d232b")
-            plotter.add_mesh(skull_pv, color=BONE_RGB, smooth_shading=True, specular=0.2)
-            plotter.add_mesh(skin_pv, color=SKIN_RGB, opacity=skin_opacity, smooth_shading=True)
+            # Shading uses the meshes' own vertex normals (smooth_shading would recompute them).
+            plotter.add_mesh(skull_pv, color=BONE_RGB, specular=0.2)
+            plotter.add_mesh(skin_pv, color=SKIN_RGB, opacity=skin_opacity)
             label = {"front": "front (anterior)", "left": "left side"}[view]
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
             _set_view(plotter, centre, radius, view)
