@@ -26,7 +26,8 @@ def find_data_dir(data_dir: str | Path | None) -> Path:
     candidates = [Path(data_dir)] if data_dir else []
     if os.environ.get("FACERECON_DATA"):
         candidates.append(Path(os.environ["FACERECON_DATA"]))
-    candidates += [Path.cwd() / ".." / "shared" / "data", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"]
+    checkout = Path(__file__).resolve().parents[1]
+    candidates += [Path.cwd() / ".." / "shared" / "data", checkout / ".." / "shared" / "data"]
     for c in candidates:
         if (c / "vhf-head" / "dicom").is_dir():
             return c.resolve()
@@ -46,12 +47,11 @@ def _median_time(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
 
 def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | None = None, repeat: int = 3) -> dict:
     """Run every benchmark, print a table and optionally write ``{"seconds", "ratios", "memory_mb", ...}``."""
-    from skimage import measure
-
     from facerecon.extract import run_extract
     from facerecon.volume import _vtk
     from facerecon.volume.io import load_volume
     from facerecon.volume.surfaces import choose_thresholds
+    from skimage import measure
 
     data = find_data_dir(data_dir)
     dicom = data / "vhf-head" / "dicom"

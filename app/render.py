@@ -6,7 +6,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-
 from facerecon.volume.mesh import Mesh, atomic_write_bytes
 
 SKIN_RGB = (0.93, 0.76, 0.65)

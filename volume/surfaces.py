@@ -67,8 +67,8 @@ def histogram_modes(volume: Volume, *, max_samples: int = 4_000_000) -> tuple[fl
 
     The voxels are split into air and tissue by Otsu's threshold. Voxels at the exact minimum value are left
     out when that value is an isolated spike with real air above it (scanners pad outside the field of view
-    with one value, e.g. -2000 or -3024). Air is the median of the voxels below the split; soft tissue is the highest peak of
-    the smoothed histogram above it (brain and muscle outweigh fat in a head CT).
+    with one value, e.g. -2000 or -3024). Air is the median of the voxels below the split; soft tissue is the
+    highest peak of the smoothed histogram above it (brain and muscle outweigh fat in a head CT).
 
     Returns
     -------

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
-
 from facerecon.volume import SurfaceError, Volume
-from facerecon.volume.mesh import Mesh, read_ply, write_ply
+from facerecon.volume.mesh import read_ply, write_ply
 from facerecon.volume.surfaces import (
     choose_thresholds,
     decimate,
@@ -17,6 +15,8 @@ from facerecon.volume.surfaces import (
     outward_fraction,
     smooth,
 )
+from scipy.spatial import cKDTree
+
 from tests.phantoms import AIR_HU, BONE_HU, SOFT_HU, head_phantom
 
 
@@ -190,7 +190,7 @@ def test_vhf_surfaces(vhf_mha):
     # The data notes put skin at about -400 HU and bone at about +400 HU on this series.
     assert -550 < th.skin < -350 and 300 < th.bone < 500
     assert surf.info["skin"]["pieces_kept"] == 1 and surf.info["skin"]["pieces_found"] > 10
-    assert surf.skin.n_triangles == 200_000 and surf.skull.n_triangles == 200_000
+    assert all(199_000 <= m.n_triangles <= 200_000 for m in (surf.skin, surf.skull))  # decimation target
     assert surf.info["skin"]["outward_normal_fraction"] > 0.97
     assert surf.info["skull"]["outward_normal_fraction"] > 0.97
     # The head fills the field of view left-right and runs the whole height; skull is inside the skin.

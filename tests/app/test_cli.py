@@ -1,0 +1,187 @@
+"""The command line as a user drives it: `facerecon extract` on a phantom, and the bad-input battery."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from facerecon.cli import main
+from facerecon.progress import TerminalProgress
+from facerecon.volume.formats import write_metaimage
+from facerecon.volume.mesh import read_ply
+
+
+def _png_pixels(path: Path) -> np.ndarray:
+    from vtkmodules.util import numpy_support
+    from vtkmodules.vtkIOImage import vtkPNGReader
+
+    reader = vtkPNGReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    img = reader.GetOutput()
+    w, h, _ = img.GetDimensions()
+    return numpy_support.vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, -1)
+
+
+@pytest.fixture(scope="module")
+def phantom_mha(tmp_path_factory, small_phantom) -> Path:
+    path = tmp_path_factory.mktemp("input") / "phantom.mha"
+    write_metaimage(small_phantom.volume, path)
+    return path
+
+
+def test_extract_writes_surfaces_record_and_preview(tmp_path, phantom_mha, small_phantom, capsys):
+    out = tmp_path / "out"
+    rc = main(["extract", str(phantom_mha), "--out", str(out), "--triangles", "20000"])
+    assert rc == 0
+    assert sorted(p.name for p in out.iterdir()) == ["extract.json", "preview.png", "skin.ply", "skull.ply"]
+    record = json.loads((out / "extract.json").read_text())
+    assert record["input"]["sha256"] == hashlib.sha256(phantom_mha.read_bytes()).hexdigest()
+    assert record["thresholds"]["skin_method"].startswith("histogram")
+    assert record["skin"]["pieces_kept"] == 1 and record["skin"]["triangles"] <= 20000
+    assert record["volume"]["frame"] == "LPS" and record["parameters"]["target_triangles"] == 20000
+    assert {"load", "surfaces", "total"} <= set(record["timings_s"])
+    skin = read_ply(out / "skin.ply")
+    # Vertices are in the CT's LPS mm: they lie on the phantom's analytic skin (0.5 voxel, as in test_surfaces).
+    assert np.abs(small_phantom.skin.distance(skin.vertices)).max() < 0.5 * small_phantom.volume.spacing.min()
+    pixels = _png_pixels(out / "preview.png")
+    assert pixels.shape[0] > 300 and pixels.shape[1] > 600
+    # Not blank: the skull and skin cover a good part of both views with many distinct shades.
+    background = pixels[2, pixels.shape[1] // 2]
+    covered = np.any(pixels[..., :3] != background[:3], axis=-1).mean()
+    assert 0.05 < covered < 0.9, covered
+    assert "skin" in capsys.readouterr().out
+
+
+def _run_bad(args: list[str], capsys) -> str:
+    rc = main(args)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("facerecon: error: ")
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def _write_series(volume, folder: Path, **kw) -> list[Path]:
+    from facerecon.volume.dicom import write_dicom_series
+
+    folder.mkdir(parents=True, exist_ok=True)
+    return write_dicom_series(volume, folder, **kw)
+
+
+def _case_missing(tmp: Path, ph) -> tuple[Path, str]:
+    return tmp / "nowhere", "no such file"
+
+
+def _case_empty(tmp: Path, ph) -> tuple[Path, str]:
+    (tmp / "empty").mkdir()
+    return tmp / "empty", "empty"
+
+
+def _case_not_dicom(tmp: Path, ph) -> tuple[Path, str]:
+    d = tmp / "notes"
+    d.mkdir()
+    for n in range(3):
+        (d / f"note{n}.txt").write_text("not an image\n")
+    return d, "no DICOM"
+
+
+def _case_mr(tmp: Path, ph) -> tuple[Path, str]:
+    _write_series(ph.volume, tmp / "mr", modality="MR")
+    return tmp / "mr", "MR"
+
+
+def _case_truncated_dicom(tmp: Path, ph) -> tuple[Path, str]:
+    files = _write_series(ph.volume, tmp / "cut")
+    victim = sorted(files)[len(files) // 2]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    return tmp / "cut", victim.name
+
+
+def _case_mixed(tmp: Path, ph) -> tuple[Path, str]:
+    from pydicom.uid import generate_uid
+
+    uid = generate_uid()
+    _write_series(ph.volume, tmp / "mixed", series_uid=uid)
+    small = ph.volume.with_values(ph.volume.hu)  # same grid...
+    cropped = type(small)(small.hu[:, :-3, :], small.spacing, small.origin, small.direction)  # ...fewer rows
+    from facerecon.volume.dicom import write_dicom_series
+
+    other = tmp / "mixed_b"
+    other.mkdir()
+    files = write_dicom_series(cropped, other, series_uid=uid)
+    shutil.move(str(sorted(files)[0]), str(tmp / "mixed" / "odd.dcm"))
+    return tmp / "mixed", "mixed"
+
+
+def _case_truncated_mha(tmp: Path, ph) -> tuple[Path, str]:
+    path = tmp / "cut.mha"
+    write_metaimage(ph.volume, path, compress=False)
+    path.write_bytes(path.read_bytes()[:-1000])
+    return path, "cut.mha"
+
+
+def _case_unknown_suffix(tmp: Path, ph) -> tuple[Path, str]:
+    path = tmp / "head.xyz"
+    path.write_text("hello")
+    return path, "not a recognised"
+
+
+BAD_CASES = [_case_missing, _case_empty, _case_not_dicom, _case_mr, _case_truncated_dicom, _case_mixed,
+             _case_truncated_mha, _case_unknown_suffix]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", BAD_CASES, ids=lambda c: c.__name__[6:])
+def test_bad_input_one_line_and_nothing_written(case, tmp_path, small_phantom, capsys):
+    bad, expected = case(tmp_path, small_phantom)
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = out / "skin.ply"
+    earlier.write_bytes(b"an earlier result that must survive")
+    line = _run_bad(["extract", str(bad), "--out", str(out)], capsys)
+    assert expected.lower() in line.lower(), line
+    assert str(bad.name) in line or str(bad) in line, line
+    assert sorted(p.name for p in out.iterdir()) == ["skin.ply"]
+    assert earlier.read_bytes() == b"an earlier result that must survive"
+
+
+def test_threshold_outside_data_is_one_line(tmp_path, phantom_mha, capsys):
+    line = _run_bad(["extract", str(phantom_mha), "--out", str(tmp_path / "o"), "--skin-hu", "-5000"], capsys)
+    assert "outside the data range" in line
+
+
+def test_progress_draws_only_on_a_terminal():
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    tty, pipe = Tty(), io.StringIO()
+    for stream in (tty, pipe):
+        p = TerminalProgress("extract", stream)
+        p(0.5, "halfway")
+        p.done()
+    assert "50%" in tty.getvalue() and "halfway" in tty.getvalue()
+    assert pipe.getvalue() == ""
+
+
+@pytest.mark.slow
+def test_demo_runs_from_the_installed_package(tmp_path):
+    """The README's main job: the console script finds the bundled sample through the package."""
+    exe = Path(sys.executable).with_name("facerecon")
+    proc = subprocess.run([str(exe), "demo", "--out", str(tmp_path / "demo")], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((tmp_path / "demo" / "extract.json").read_text())
+    assert record["input"]["path"].endswith("vhf_head_1mm.mha")
+    # Quadric decimation stops within a few triangles of the target.
+    assert all(199_000 <= record[s]["triangles"] <= 200_000 for s in ("skin", "skull"))
+    assert -550 < record["thresholds"]["skin_hu"] < -350 and 300 < record["thresholds"]["bone_hu"] < 500
