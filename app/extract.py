@@ -90,6 +90,7 @@ def run_extract(
         },
         "skin": surfaces.info["skin"],
         "skull": surfaces.info["skull"],
+        "foreign_objects": surfaces.info.get("foreign_objects"),
         "outputs": {
             "skin.ply": "outer skin, binary PLY, vertices in the CT's LPS mm, outward normals",
             "skull.ply": "cranium and mandible, binary PLY, LPS mm, outward normals",

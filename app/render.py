@@ -59,15 +59,16 @@ def render_skull_in_skin(
     path = Path(path)
     plotter = _plotter((1, 2), window_size)
     try:
-        skin_pv, skull_pv = to_pyvista(skin), to_pyvista(skull)
+        skin_pv, skull_pv = to_pyvista(skin, normals=False), to_pyvista(skull, normals=False)
         lo, hi = skin.vertices.min(0), skin.vertices.max(0)
         centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
         for col, view in enumerate(("front", "left")):
             plotter.subplot(0, col)
             plotter.set_background("#1d232b")
-            # Shading uses the meshes' own vertex normals (smooth_shading would recompute them).
-            plotter.add_mesh(skull_pv, color=BONE_RGB, specular=0.2)
-            plotter.add_mesh(skin_pv, color=SKIN_RGB, opacity=skin_opacity)
+            # pyvista's smooth shading (its own normals, Phong) renders the 1 mm terraces of a CT isosurface far
+            # less harshly than Gouraud shading with our vertex normals (compared side by side on the VHF skull).
+            plotter.add_mesh(skull_pv, color=BONE_RGB, smooth_shading=True, specular=0.2)
+            plotter.add_mesh(skin_pv, color=SKIN_RGB, opacity=skin_opacity, smooth_shading=True)
             label = {"front": "front (anterior)", "left": "left side"}[view]
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
             _set_view(plotter, centre, radius, view)
