@@ -1,0 +1,194 @@
+"""Mesh queries used by the fitting: ray casting (Embree), exact closest points (libigl), smoothed normals.
+
+All inputs and outputs are in LPS mm. Embree works in float32, so meshes are shifted to their own centroid first
+(CT coordinates reach ~2000 mm, where float32 keeps only ~1e-4 mm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from facerecon.volume.mesh import Mesh
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class Hits:
+    """First ray hits: distance along the (unit) direction, triangle id and barycentric (u, v); misses: inf, -1."""
+
+    distance: np.ndarray
+    triangle: np.ndarray
+    barycentric: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        return self.triangle >= 0
+
+    def points(self, mesh: Mesh) -> np.ndarray:
+        """(N, 3) hit positions on `mesh` (any mesh with the same triangles, e.g. the unwarped template)."""
+        tri = mesh.vertices[mesh.faces[np.maximum(self.triangle, 0)]]
+        u, v = self.barycentric[:, 0:1], self.barycentric[:, 1:2]
+        pts = (1.0 - u - v) * tri[:, 0] + u * tri[:, 1] + v * tri[:, 2]
+        pts[~self.hit] = np.nan
+        return pts
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+
+
+class RayCaster:
+    """First-hit ray queries against a triangle mesh through Embree (embreex)."""
+
+    def __init__(self, mesh: Mesh):
+        from embreex import mesh_construction, rtcore_scene
+
+        self.mesh = mesh
+        self.shift = mesh.vertices.mean(0) if len(mesh.vertices) else np.zeros(3)
+        self._scene = rtcore_scene.EmbreeScene()
+        triangles = (mesh.vertices - self.shift)[mesh.faces].astype(np.float32)
+        self._geometry = mesh_construction.TriangleMesh(self._scene, triangles)
+
+    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
+        """Nearest intersection along each ray (origins (N, 3), directions (N, 3), not necessarily unit)."""
+        origins = np.atleast_2d(np.asarray(origins, float))
+        d = _unit(np.atleast_2d(directions))
+        res = self._scene.run((origins - self.shift).astype(np.float32), d.astype(np.float32), output=1)
+        tri = res["primID"].astype(np.int64)
+        hit = (res["geomID"] >= 0) & (tri >= 0)
+        tri[~hit] = -1
+        dist = np.where(hit, res["tfar"].astype(float), np.inf)
+        bary = np.stack([res["u"], res["v"]], axis=1).astype(float)
+        return Hits(dist, tri, bary)
+
+
+def brute_force_first_hit(mesh: Mesh, origins: np.ndarray, directions: np.ndarray) -> Hits:
+    """Reference ray caster: every ray against every triangle (Möller–Trumbore, vectorised per ray)."""
+    v = mesh.vertices[mesh.faces]
+    v0, e1, e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+    origins = np.atleast_2d(np.asarray(origins, float))
+    dirs = _unit(np.atleast_2d(directions))
+    dist = np.full(len(origins), np.inf)
+    tri = np.full(len(origins), -1, np.int64)
+    bary = np.zeros((len(origins), 2))
+    for k, (o, d) in enumerate(zip(origins, dirs, strict=True)):
+        p = np.cross(d, e2)
+        det = np.einsum("ij,ij->i", e1, p)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        s = o - v0
+        u = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, e1)
+        w = (q @ d) * inv
+        t = np.einsum("ij,ij->i", e2, q) * inv
+        good = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 0)
+        if np.any(good):
+            i = np.flatnonzero(good)[np.argmin(t[good])]
+            dist[k], tri[k], bary[k] = t[i], i, (u[i], w[i])
+    return Hits(dist, tri, bary)
+
+
+def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points on triangles (a, b, c) to points p, all (N, 3) (Ericson, Real-Time Collision Detection 5.1.5)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = np.where(np.abs(va + vb + vc) > 1e-300, va + vb + vc, 1.0)
+    v, w = vb / denom, vc / denom
+    out = a + ab * v[:, None] + ac * w[:, None]  # inside the face
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # edge regions
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        t = d1 / (d1 - d3)
+        out[m] = (a + ab * t[:, None])[m]
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        t = d2 / (d2 - d6)
+        out[m] = (a + ac * t[:, None])[m]
+        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        out[m] = (b + (c - b) * t[:, None])[m]
+    # vertex regions last (they take precedence)
+    out[(d1 <= 0) & (d2 <= 0)] = a[(d1 <= 0) & (d2 <= 0)]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
+    return out
+
+
+class ClosestPoint:
+    """Exact closest points on a triangle mesh (libigl's AABB tree, built once), with a robust inside/outside sign."""
+
+    def __init__(self, mesh: Mesh):
+        import igl
+
+        self.mesh = mesh
+        self.shift = mesh.vertices.mean(0) if len(mesh.vertices) else np.zeros(3)
+        self._v = np.ascontiguousarray(mesh.vertices - self.shift)
+        self._f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+        self._tree = igl.AABB()
+        self._tree.init(self._v, self._f)
+        self.normals = mesh.face_normals()
+        tri = mesh.vertices[mesh.faces]
+        self.centroids = tri.mean(1)
+        self.radius = float(np.linalg.norm(tri - self.centroids[:, None], axis=-1).max()) if len(tri) else 0.0
+        self._centroid_tree: cKDTree | None = None
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distances (N,), closest points (N, 3) and triangle ids (N,) for (N, 3) `points` (mm)."""
+        p = np.ascontiguousarray(np.atleast_2d(np.asarray(points, float)) - self.shift)
+        sq, tri, closest = self._tree.squared_distance(self._v, self._f, p)
+        return np.sqrt(np.maximum(sq, 0.0)), closest + self.shift, tri.astype(np.int64)
+
+    def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Signed distances (positive outside, along the outward normals), closest points and triangles.
+
+        Where the closest point lies on an edge or vertex, the normals of every triangle touching it are summed
+        (a pseudo-normal), so such points are classified consistently.
+        """
+        points = np.atleast_2d(np.asarray(points, float))
+        dist, closest, tri = self.query(points)
+        offset = points - closest
+        sign = np.sign(np.einsum("ij,ij->i", offset, self.normals[tri]))
+        cos = np.abs(np.einsum("ij,ij->i", _unit(offset), self.normals[tri]))
+        ambiguous = np.flatnonzero((cos < 0.3) & (dist > 1e-9))
+        if ambiguous.size:
+            if self._centroid_tree is None:
+                self._centroid_tree = cKDTree(self.centroids)
+            v, f = self.mesh.vertices, self.mesh.faces
+            for i in ambiguous:
+                ids = np.array(self._centroid_tree.query_ball_point(closest[i], self.radius + 1e-6), dtype=np.int64)
+                ff = f[ids]
+                cpi = _closest_on_triangles(np.repeat(closest[i : i + 1], len(ids), 0), v[ff[:, 0]], v[ff[:, 1]],
+                                            v[ff[:, 2]])  # fmt: skip
+                touching = ids[np.linalg.norm(cpi - closest[i], axis=1) < 1e-6]
+                if touching.size:
+                    s = np.sign(offset[i] @ self.normals[touching].sum(0))
+                    sign[i] = s if s != 0 else sign[i]
+        sign[sign == 0] = 1.0
+        return sign * dist, closest, tri
+
+
+def smoothed_normals(mesh: Mesh, points: np.ndarray, *, radius_mm: float, tree: cKDTree | None = None,
+                     face_normals: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """Unit normals at `points`: area-weighted mean of the face normals within `radius_mm` of each point.
+
+    Single-triangle normals on scanned skulls are unreliable (Kähler et al. 2003 §7); averaging over a few mm follows
+    the bone's shape instead of its noise.
+    """
+    tri = mesh.vertices[mesh.faces]
+    if tree is None:
+        tree = cKDTree(tri.mean(1))
+    area_normals = face_normals if face_normals is not None else mesh.face_normals(unit=False)
+    out = np.zeros((len(points), 3))
+    for i, ids in enumerate(tree.query_ball_point(np.atleast_2d(points), radius_mm)):
+        if not ids:
+            ids = [int(tree.query(points[i])[1])]
+        out[i] = area_normals[ids].sum(0)
+    return _unit(out)

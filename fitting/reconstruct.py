@@ -1,0 +1,261 @@
+"""The reconstruction: skull landmarks + tissue depths → skin targets → a warped template head (paper §3–4).
+
+:class:`SkullContext` holds everything derived from the skull alone (ray caster, closest-point tree, face-normal
+tree), so re-fitting another build or after moving one landmark costs only the warps.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from facerecon.volume.mesh import Mesh
+from scipy.spatial import cKDTree
+
+from .extra import extra_skull_points, skin_partners
+from .frame import head_frame
+from .geometry import ClosestPoint, RayCaster, smoothed_normals
+from .hints import Guides, HintOptions, apply_hints
+from .landmarks import LandmarkSet, load_catalogue, skin_only_ids, skull_landmark_ids
+from .tables import DepthTable
+from .template import Template
+from .warp import ThinPlateWarp, fit_similarity
+
+HINTED_SKIN_ONLY = ("al_L", "al_R", "prn", "ch_L", "ch_R")
+
+
+class ReconstructionError(ValueError):
+    """Inputs that cannot give a reconstruction (too few landmarks, unknown exclusions, ...)."""
+
+
+class SkullContext:
+    """Acceleration structures on one skull mesh (LPS mm), built once."""
+
+    def __init__(self, skull: Mesh):
+        self.skull = skull
+        self.caster = RayCaster(skull)
+        self.closest = ClosestPoint(skull)
+        self.face_tree = cKDTree(skull.vertices[skull.faces].mean(1))
+        self.area_normals = skull.face_normals(unit=False)
+
+    def normals_at(self, points: np.ndarray, radius_mm: float) -> np.ndarray:
+        return smoothed_normals(self.skull, points, radius_mm=radius_mm, tree=self.face_tree,
+                                face_normals=self.area_normals)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    sex: str = "F"
+    build: str = "normal"
+    exclude: tuple[str, ...] = ()
+    allow_fallback: bool = True
+    normal_radius_mm: float = 5.0
+    direction_overrides: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    extra_landmarks: bool = True
+    hints: HintOptions | None = HintOptions()
+    clearance_mm: float = 1.0
+
+
+@dataclass
+class Reconstruction:
+    mesh: Mesh  # template topology, LPS mm
+    skull_landmarks: LandmarkSet
+    skin_targets: LandmarkSet
+    depths: dict[str, dict[str, Any]]
+    extra: dict[str, Any]
+    hints: list[dict[str, Any]]
+    stages: list[dict[str, Any]]
+    notes: list[str]
+    timings: dict[str, float]
+
+
+def vertex_areas(mesh: Mesh) -> np.ndarray:
+    """(V,) one third of the area of the triangles around each vertex (mm²)."""
+    a = 0.5 * np.linalg.norm(mesh.face_normals(unit=False), axis=1)
+    out = np.zeros(len(mesh.vertices))
+    for c in range(3):
+        np.add.at(out, mesh.faces[:, c], a / 3.0)
+    return out
+
+
+def skin_skull_check(
+    ctx: SkullContext,
+    skin: Mesh,
+    *,
+    clearance_mm: float = 1.0,
+    region: np.ndarray | None = None,
+    region_names: dict[int, str] | None = None,
+) -> dict[str, Any]:
+    """Where the skin lies inside the bone or closer than `clearance_mm` to it: areas, depth, places."""
+    signed, _, _ = ctx.closest.signed(skin.vertices)
+    area = vertex_areas(skin)
+    inside = signed < 0
+    close = signed < clearance_mm
+    worst = np.argsort(signed)[:5]
+    out: dict[str, Any] = {
+        "area_inside_bone_mm2": round(float(area[inside].sum()), 1),
+        f"area_within_{clearance_mm:g}mm_mm2": round(float(area[close].sum()), 1),
+        "vertices_inside_bone": int(inside.sum()),
+        "max_depth_inside_bone_mm": round(float(max(0.0, -signed.min())), 2),
+        "worst": [{"vertex": int(i), "signed_mm": round(float(signed[i]), 2),
+                   "lps_mm": skin.vertices[i].round(1).tolist(),
+                   **({"region": region_names.get(int(region[i]), str(region[i]))} if region is not None
+                      and region_names else {})} for i in worst if signed[i] < clearance_mm],  # fmt: skip
+    }
+    if region is not None and region_names:
+        out["area_within_clearance_by_region_mm2"] = {
+            name: round(float(area[close & (region == code)].sum()), 1) for code, name in region_names.items()
+            if np.any(close & (region == code))
+        }
+    return out
+
+
+def reconstruct(
+    ctx: SkullContext,
+    landmarks: LandmarkSet,
+    template: Template,
+    table: DepthTable,
+    options: ReconstructOptions = ReconstructOptions(),
+    guides: Guides | None = None,
+) -> Reconstruction:
+    """Fit `template` to the skull in `ctx` from its `landmarks` and the tissue depths of `table`.
+
+    Raises
+    ------
+    ReconstructionError, TableError, WarpError
+        With a message naming what is missing or degenerate.
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    notes: list[str] = []
+    catalogue = load_catalogue()
+    unknown = [e for e in options.exclude if e not in catalogue and e not in {c.base for c in catalogue.values()}]
+    if unknown:
+        raise ReconstructionError(f"--exclude names unknown landmarks: {', '.join(unknown)}")
+    excluded = {i for i in skull_landmark_ids() if i in options.exclude or catalogue[i].base in options.exclude}
+    ids = []
+    for i in skull_landmark_ids():
+        if i in excluded:
+            continue
+        if i not in landmarks:
+            notes.append(f"{i}: {'undefined' if i in landmarks.names else 'absent'} in the landmark file; not used")
+            continue
+        ids.append(i)
+    if len(ids) < 4:
+        raise ReconstructionError(f"only {len(ids)} usable skull landmarks ({', '.join(ids)}); at least 4 are needed")
+
+    # Tissue-depth vectors (paper §3): q = s + d * n, n averaged over a radius.
+    s = np.array([landmarks[i] for i in ids])
+    normals = ctx.normals_at(s, options.normal_radius_mm)
+    depths: dict[str, dict[str, Any]] = {}
+    d = np.zeros(len(ids))
+    for k, i in enumerate(ids):
+        value, source = table.depth(i, sex=options.sex, build=options.build, allow_fallback=options.allow_fallback)
+        d[k] = value
+        if i in options.direction_overrides:
+            v = np.asarray(options.direction_overrides[i], float)
+            normals[k] = v / np.linalg.norm(v)
+            source += "; direction overridden"
+        depths[i] = {"depth_mm": value, "source": source, "normal": normals[k].round(5).tolist()}
+        if source.startswith("fallback"):
+            notes.append(f"{i}: {source}")
+    q = s + d[:, None] * normals
+    timings["targets"] = time.perf_counter() - t0
+
+    # Template skin landmarks, similarity-aligned to the targets, then the first warp.
+    t = time.perf_counter()
+    tl = template.landmarks
+    p = np.array([tl[i] for i in ids])
+    sim = fit_similarity(p, q)
+    base = Mesh(sim(template.mesh.vertices), template.mesh.faces)
+    p = sim(p)
+    skin_only = [i for i in skin_only_ids() if i in tl]
+    p_skin_only = sim(np.array([tl[i] for i in skin_only]))
+    warp = ThinPlateWarp(p, q, names=ids)
+    skin = Mesh(warp(base.vertices), base.faces)
+    timings["warp_landmarks"] = time.perf_counter() - t
+    stages = [{"stage": "landmarks", "pairs": len(ids),
+               **skin_skull_check(ctx, skin, clearance_mm=options.clearance_mm, region=template.region,
+                                  region_names=template.region_names)}]  # fmt: skip
+
+    # Automatic extra landmarks (paper §4.2).
+    t = time.perf_counter()
+    frame = head_frame(landmarks.subset(ids))
+    extra_info: dict[str, Any] = {"count": 0, "points": []}
+    src, dst, pair_names = p, q, list(ids)
+    if options.extra_landmarks:
+        pts, arc_notes = extra_skull_points(ctx.caster, dict(zip(ids, s, strict=True)),
+                                            dict(zip(ids, d, strict=True)), frame, ctx.skull)  # fmt: skip
+        notes += arc_notes
+        if len(pts.names):
+            n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
+            q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
+            p_e, ok = skin_partners(skin, base, pts.points_lps, n_e)
+            # Keep partners that are hit and not on top of an existing source landmark.
+            if np.any(ok):
+                gap = cKDTree(p).query(np.where(ok[:, None], p_e, 0.0))[0]
+                ok &= gap > 2.0
+            for k, name in enumerate(pts.names):
+                extra_info["points"].append({"name": name, "arc": pts.arcs[k], "used": bool(ok[k]),
+                                             "skull_lps_mm": pts.points_lps[k].round(2).tolist(),
+                                             "depth_mm": round(float(pts.depth_mm[k]), 2)})  # fmt: skip
+            if np.any(~ok):
+                notes.append(f"extra landmarks: {int((~ok).sum())} of {len(ok)} had no usable skin partner")
+            src = np.vstack([p, p_e[ok]])
+            dst = np.vstack([q, q_e[ok]])
+            pair_names += [n for n, k in zip(pts.names, ok, strict=True) if k]
+            extra_info["count"] = int(ok.sum())
+            warp = ThinPlateWarp(src, dst, names=pair_names)
+            skin = Mesh(warp(base.vertices), base.faces)
+    timings["extra_landmarks"] = time.perf_counter() - t
+    stages.append({"stage": "extra_landmarks", "pairs": len(pair_names),
+                   **skin_skull_check(ctx, skin, clearance_mm=options.clearance_mm, region=template.region,
+                                      region_names=template.region_names)})  # fmt: skip
+
+    # Hints (paper §4.3), then the refining warp.
+    t = time.perf_counter()
+    targets = dict(zip(pair_names, dst, strict=True))
+    current_skin_only = dict(zip(skin_only, warp(p_skin_only), strict=True))
+    hint_report: list[dict[str, Any]] = []
+    if options.hints is not None and guides is not None:
+        moved, hint_report = apply_hints({**targets, **current_skin_only}, dict(zip(ids, s, strict=True)), guides,
+                                         frame, options.hints)  # fmt: skip
+        src_list, dst_list, names = list(src), list(dst), list(pair_names)
+        for name, point in moved.items():
+            if name in names:
+                dst_list[names.index(name)] = point
+            else:
+                src_list.append(p_skin_only[skin_only.index(name)])
+                dst_list.append(point)
+                names.append(name)
+        src, dst, pair_names = np.array(src_list), np.array(dst_list), names
+        if moved:
+            warp = ThinPlateWarp(src, dst, names=pair_names)
+            skin = Mesh(warp(base.vertices), base.faces)
+        stages.append({"stage": "hints", "pairs": len(pair_names),
+                       **skin_skull_check(ctx, skin, clearance_mm=options.clearance_mm, region=template.region,
+                                          region_names=template.region_names)})  # fmt: skip
+    elif options.hints is not None:
+        notes.append("hints: no guides given; the nose and mouth keep the template's proportions")
+    timings["hints"] = time.perf_counter() - t
+
+    final_targets = dict(zip(pair_names, dst, strict=True))
+    skin_names = [n for n in pair_names if not n.startswith("x_")]
+    for n in skin_only:
+        if n not in final_targets:
+            final_targets[n] = warp(p_skin_only[skin_only.index(n)][None])[0]
+            skin_names.append(n)
+    skin_targets = LandmarkSet(skin_names, np.array([final_targets[n] for n in skin_names]),
+                               ["defined"] * len(skin_names),
+                               ["target" if n in pair_names else "warped template landmark (unconstrained)"
+                                for n in skin_names])  # fmt: skip
+    timings["total"] = time.perf_counter() - t0
+    extra_info["pairs_total"] = len(pair_names)
+    extra_info["similarity"] = {"scale": round(sim.scale, 5), "rotation": sim.rotation.round(6).tolist(),
+                                "translation_mm": sim.translation.round(3).tolist()}  # fmt: skip
+    extra_info["head_frame"] = {"left": frame.left.round(5).tolist(), "anterior": frame.anterior.round(5).tolist(),
+                                "superior": frame.superior.round(5).tolist()}  # fmt: skip
+    return Reconstruction(skin, landmarks.subset(ids), skin_targets, depths, extra_info, hint_report, stages, notes,
+                          {k: round(v, 4) for k, v in timings.items()})  # fmt: skip

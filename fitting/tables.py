@@ -1,0 +1,160 @@
+"""Soft-tissue depth tables: the shipped Rhine & Moore 1984 table, user CSVs, and explicit fallbacks.
+
+A table file is a CSV with a ``#`` header block (source, population, method, units, version, uncertain cells) and
+one row per landmark base id with columns ``M_slender .. F_obese``; or, for a user's own measurements, two columns
+``id,depth_mm`` (one value per landmark id, e.g. ``zy_L``, or per base id such as ``zy``).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from facerecon.resources import resource_path
+
+SEXES = ("F", "M")
+BUILDS = ("slender", "normal", "obese")
+SHIPPED = {"rhine1984": "rhine_moore_1984.csv"}
+
+
+class TableError(ValueError):
+    """A tissue-depth table that cannot be used, or a landmark it has no value for."""
+
+
+@dataclass
+class DepthTable:
+    """Tissue depths in mm by landmark, sex and build (or a single column for a user's own table)."""
+
+    name: str
+    header: dict[str, str]
+    values: dict[str, dict[str, float | None]]  # base or id -> column ("M_normal" or "depth_mm") -> mm
+    alternatives: dict[str, str] = field(default_factory=dict)
+    sha256: str = ""
+    path: str = ""
+    fallbacks: dict[str, tuple[str, str]] = field(default_factory=dict)  # base -> (source base, reason)
+
+    @property
+    def single_column(self) -> bool:
+        return all(set(v) <= {"depth_mm"} for v in self.values.values())
+
+    def depth(self, landmark_id: str, *, sex: str, build: str, allow_fallback: bool = True) -> tuple[float, str]:
+        """Depth (mm) for `landmark_id` (e.g. ``zy_L``) and where it came from.
+
+        Raises
+        ------
+        TableError
+            When the table has no value and no fallback applies (or fallbacks are disallowed).
+        """
+        base = landmark_id.rsplit("_", 1)[0] if landmark_id.endswith(("_L", "_R")) else landmark_id
+        column = "depth_mm" if self.single_column else _column(sex, build)
+        for key in (landmark_id, base):
+            value = self.values.get(key, {}).get(column)
+            if value is not None:
+                return value, f"{self.name} {key} {column}"
+        if allow_fallback and base in self.fallbacks:
+            source, reason = self.fallbacks[base]
+            value = self.values.get(source, {}).get(column)
+            if value is not None:
+                return value, f"fallback: {self.name} {source} {column} ({reason})"
+        raise TableError(
+            f"tissue-depth table {self.name!r} has no {column} value for landmark {landmark_id!r}"
+            + ("" if allow_fallback else " (fallbacks disabled)")
+            + "; exclude it with --exclude or use a table that has it"
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "path": self.path, "sha256": self.sha256, "header": self.header,
+                "uncertain_cells": self.alternatives}  # fmt: skip
+
+
+def _column(sex: str, build: str) -> str:
+    if sex not in SEXES:
+        raise TableError(f"sex must be one of {', '.join(SEXES)}, got {sex!r}")
+    if build not in BUILDS:
+        raise TableError(f"build must be one of {', '.join(BUILDS)}, got {build!r}")
+    return f"{sex}_{build}"
+
+
+def _parse(path: Path, name: str) -> DepthTable:
+    try:
+        raw = path.read_bytes()
+        text = raw.decode("utf-8-sig")
+    except FileNotFoundError:
+        raise TableError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise TableError(f"{path}: cannot read tissue-depth table ({exc})") from None
+    header: dict[str, str] = {}
+    body = []
+    last_key = None
+    for line in text.splitlines():
+        if line.startswith("#"):
+            content = line[1:].strip()
+            if ":" in content and not content.startswith(" "):
+                key, _, value = content.partition(":")
+                if key.strip().isidentifier():
+                    last_key = key.strip()
+                    header[last_key] = value.strip()
+                    continue
+            if last_key and content:
+                header[last_key] += " " + content
+        elif line.strip():
+            body.append(line)
+    if not body:
+        raise TableError(f"{path}: tissue-depth table has no rows")
+    reader = csv.DictReader(body)
+    fields = reader.fieldnames or []
+    key_col = "base" if "base" in fields else "id" if "id" in fields else None
+    if key_col is None:
+        raise TableError(f"{path}: needs a 'base' or 'id' column, got columns {fields}")
+    data_cols = [c for c in fields if c in {f"{s}_{b}" for s in SEXES for b in BUILDS} or c == "depth_mm"]
+    if not data_cols:
+        raise TableError(f"{path}: needs depth columns (M_slender .. F_obese, or depth_mm), got {fields}")
+    values: dict[str, dict[str, float | None]] = {}
+    alternatives: dict[str, str] = {}
+    for lineno, row in enumerate(reader, start=2):
+        key = (row.get(key_col) or "").strip()
+        if not key:
+            raise TableError(f"{path}: row {lineno} has no {key_col}")
+        cells = {}
+        for c in data_cols:
+            cell = (row.get(c) or "").strip()
+            if cell == "":
+                cells[c] = None
+                continue
+            try:
+                v = float(cell)
+            except ValueError:
+                raise TableError(f"{path}: row {lineno} ({key}) column {c}: {cell!r} is not a number") from None
+            if not 0.0 <= v <= 60.0:
+                raise TableError(f"{path}: row {lineno} ({key}) column {c}: {v} mm is outside 0-60 mm")
+            cells[c] = v
+        values[key] = cells
+        if row.get("alternatives"):
+            alternatives[key] = row["alternatives"]
+    return DepthTable(name, header, values, alternatives, hashlib.sha256(raw).hexdigest(), str(path))
+
+
+def _fallbacks() -> dict[str, tuple[str, str]]:
+    path = resource_path("tables", "fallbacks.csv")
+    rows = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln and not ln.startswith("#")]
+    out = {}
+    for row in csv.DictReader(rows):
+        kind, _, source = row["rule"].partition(":")
+        if kind == "from":
+            out[row["base"]] = (source, row["reason"])
+    return out
+
+
+def load_table(name: str = "rhine1984", *, csv_path: str | Path | None = None) -> DepthTable:
+    """A shipped table by name (``rhine1984``) or a user's CSV file (`csv_path` wins)."""
+    if csv_path is not None:
+        table = _parse(Path(csv_path), Path(csv_path).stem)
+    else:
+        if name not in SHIPPED:
+            raise TableError(f"unknown table {name!r}; shipped tables: {', '.join(SHIPPED)} (or pass --table-csv)")
+        table = _parse(resource_path("tables", SHIPPED[name]), name)
+    table.fallbacks = _fallbacks()
+    return table

@@ -1,0 +1,128 @@
+"""The landmark warp of Kähler et al. 2003 §4.2: a similarity pre-alignment, then a thin-plate RBF.
+
+f(p) = Σ c_i ‖p − p_i‖ + R p + t with Σ c_i = 0 and Σ c_i p_iᵀ = 0 (the 3-D biharmonic kernel φ(r) = r),
+solved for all three coordinates at once by LU decomposition with partial pivoting.
+
+References
+----------
+Kähler K, Haber J, Seidel H-P. Reanimating the dead: reconstruction of expressive faces from skull data.
+ACM Trans Graph 22(3):554-561, 2003. doi:10.1145/882262.882307
+Bookstein FL. Principal warps: thin-plate splines and the decomposition of deformations. IEEE TPAMI 11(6), 1989.
+doi:10.1109/34.24792
+Umeyama S. Least-squares estimation of transformation parameters between two point patterns. IEEE TPAMI 13(4),
+1991. doi:10.1109/34.88573
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import linalg
+from scipy.spatial.distance import cdist
+
+
+class WarpError(ValueError):
+    """Landmarks that cannot define a warp (too few, coplanar, coincident, non-finite)."""
+
+
+def _check_pairs(source: np.ndarray, target: np.ndarray, names: list[str] | None) -> tuple[np.ndarray, np.ndarray]:
+    source = np.asarray(source, dtype=float)
+    target = np.asarray(target, dtype=float)
+    if source.ndim != 2 or source.shape[1] != 3:
+        raise WarpError(f"`source` must have shape (N, 3), got {source.shape}")
+    if target.shape != source.shape:
+        raise WarpError(f"`target` must have the shape of `source` {source.shape}, got {target.shape}")
+    if not (np.all(np.isfinite(source)) and np.all(np.isfinite(target))):
+        raise WarpError("landmark positions must be finite (undefined landmarks must be left out)")
+    n = len(source)
+    if n < 4:
+        raise WarpError(f"At least 4 non-coplanar landmarks are needed for the warp; got {n}")
+    centred = source - source.mean(0)
+    scale = float(np.linalg.norm(centred, axis=1).max())
+    if np.linalg.matrix_rank(centred, tol=1e-6 * max(scale, 1e-12)) < 3:
+        raise WarpError(f"the {n} source landmarks are coplanar or collinear; the affine part is undetermined")
+    d = np.linalg.norm(source[:, None, :] - source[None, :, :], axis=-1)
+    d[np.diag_indices(n)] = np.inf
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    if d[i, j] <= 1e-6 * max(scale, 1.0):
+        label = (f"{names[i]!r} and {names[j]!r}" if names else f"#{i} and #{j}")
+        raise WarpError(f"source landmarks {label} coincide ({d[i, j]:.2e} mm apart); the RBF system is singular")
+    return source, target
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """p ↦ scale · R p + t."""
+
+    rotation: np.ndarray
+    scale: float
+    translation: np.ndarray
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(points, float) @ self.rotation.T + self.translation
+
+
+def fit_similarity(source: np.ndarray, target: np.ndarray) -> Similarity:
+    """Least-squares rotation, uniform scale and translation taking `source` to `target` (Umeyama 1991)."""
+    source, target = np.asarray(source, float), np.asarray(target, float)
+    ms, mt = source.mean(0), target.mean(0)
+    a, b = source - ms, target - mt
+    u, sig, vt = np.linalg.svd(b.T @ a / len(a))
+    d = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2, 2] = -1.0
+    rot = u @ d @ vt
+    var = (a**2).sum() / len(a)
+    scale = float(np.trace(np.diag(sig) @ d) / var)
+    return Similarity(rot, scale, mt - scale * rot @ ms)
+
+
+class ThinPlateWarp:
+    """The interpolating RBF warp taking `source` landmarks exactly onto `target` landmarks.
+
+    Parameters
+    ----------
+    source, target : (N, 3) ndarray
+        Corresponding points in mm (N ≥ 4, not coplanar, no two source points coincident).
+    names : list of str, optional
+        Landmark names, used in error messages.
+
+    Raises
+    ------
+    WarpError
+        For degenerate landmark configurations.
+    """
+
+    def __init__(self, source: np.ndarray, target: np.ndarray, *, names: list[str] | None = None):
+        self.source, self.target = _check_pairs(source, target, names)
+        # Work about the landmarks' centroid: CT coordinates run to ~2000 mm, which costs digits in the solve.
+        self.centre = self.source.mean(0)
+        src = self.source - self.centre
+        n = len(src)
+        a = np.zeros((n + 4, n + 4))
+        a[:n, :n] = cdist(src, src)
+        a[:n, n] = 1.0
+        a[:n, n + 1 :] = src
+        a[n, :n] = 1.0
+        a[n + 1 :, :n] = src.T
+        rhs = np.zeros((n + 4, 3))
+        rhs[:n] = self.target
+        lu = linalg.lu_factor(a, check_finite=False)  # LU with partial pivoting (LAPACK getrf)
+        sol = linalg.lu_solve(lu, rhs, check_finite=False)
+        self._src = src
+        self.weights = sol[:n]  # c_i, (N, 3)
+        self.linear = sol[n + 1 :].T  # R, (3, 3): f(p) includes R @ p
+        self.translation = sol[n] - self.linear @ self.centre  # t in the original frame
+        residual = np.abs(self(self.source) - self.target).max()
+        if not np.isfinite(residual) or residual > 1e-6 * max(1.0, float(np.abs(self.target).max())):
+            raise WarpError(f"the RBF system is ill-conditioned (residual {residual:.2e} mm at the landmarks)")
+
+    def __call__(self, points: np.ndarray, *, chunk: int = 20000) -> np.ndarray:
+        """Warp (M, 3) points (mm)."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        out = np.empty_like(points)
+        for a in range(0, len(points), chunk):
+            p = points[a : a + chunk]
+            out[a : a + chunk] = cdist(p - self.centre, self._src) @ self.weights + p @ self.linear.T + self.translation
+        return out
