@@ -47,11 +47,12 @@ def _median_time(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
 
 def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | None = None, repeat: int = 3) -> dict:
     """Run every benchmark, print a table and optionally write ``{"seconds", "ratios", "memory_mb", ...}``."""
+    from skimage import measure
+
     from facerecon.extract import run_extract
     from facerecon.volume import _vtk
     from facerecon.volume.io import load_volume
     from facerecon.volume.surfaces import choose_thresholds
-    from skimage import measure
 
     data = find_data_dir(data_dir)
     dicom = data / "vhf-head" / "dicom"

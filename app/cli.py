@@ -46,6 +46,25 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--smooth", type=_non_negative_int, default=0, help="windowed-sinc iterations (default 0)")
     ex.add_argument("--no-preview", action="store_true", help="skip preview.png")
 
+    rc = sub.add_parser("reconstruct", help="fit the template head to a CT's skull from its landmarks")
+    rc.add_argument("input", type=Path, help="the CT (DICOM folder or file, .mha, .nrrd, .nii)")
+    rc.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
+    rc.add_argument("--landmarks", type=Path, help="skull landmarks, 3D Slicer markups JSON (.mrk.json)")
+    rc.add_argument("--guides", type=Path, help="hint guides (guides.json: nasal aperture, spine, canines, CEJ)")
+    rc.add_argument("--table", default="rhine1984", help="shipped tissue-depth table (default rhine1984)")
+    rc.add_argument("--table-csv", type=Path, help="your own tissue-depth table (CSV; overrides --table)")
+    rc.add_argument("--sex", choices=("F", "M"), default="F", help="table column: sex (default F)")
+    rc.add_argument("--build", choices=("slender", "normal", "obese"), default="normal", help="table column: build")
+    rc.add_argument("--exclude", default="", help="comma-separated landmark ids to leave out, e.g. spm2,sbm2")
+    rc.add_argument("--no-fallback", action="store_true", help="a landmark without a table value is an error")
+    rc.add_argument("--no-extra", action="store_true", help="no automatic extra landmarks (paper section 4.2)")
+    rc.add_argument("--no-hints", action="store_true", help="ignore the guides (paper section 4.3)")
+    rc.add_argument("--nose-tip", choices=("krogman", "rynn2010"), default="krogman", help="nose tip rule")
+    rc.add_argument("--mouth", choices=("paper", "stephan2003"), default="paper", help="mouth width rule")
+    rc.add_argument("--normal-radius", type=float, default=5.0, help="mm over which skull normals are averaged")
+    rc.add_argument("--series", metavar="UID", help="DICOM SeriesInstanceUID to use")
+    rc.add_argument("--no-preview", action="store_true", help="skip preview.png")
+
     de = sub.add_parser("demo", help="the main job on the bundled sample CT (Visible Human Female head)")
     de.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
 
@@ -83,13 +102,57 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from facerecon.fitting.hints import HintOptions
+    from facerecon.progress import TerminalProgress
+    from facerecon.reconstruct import ReconstructJob, run_reconstruct
+
+    job = ReconstructJob(
+        input=args.input, out=args.out, landmarks=args.landmarks, guides=args.guides, table=args.table,
+        table_csv=args.table_csv, sex=args.sex, build=args.build,
+        exclude=tuple(e.strip() for e in args.exclude.split(",") if e.strip()), allow_fallback=not args.no_fallback,
+        hints=None if args.no_hints else HintOptions(nose_tip=args.nose_tip, mouth=args.mouth),
+        extra_landmarks=not args.no_extra, normal_radius_mm=args.normal_radius, series_uid=args.series,
+        preview=not args.no_preview,
+    )  # fmt: skip
+    progress = TerminalProgress("reconstruct")
+    try:
+        record = run_reconstruct(job, progress=progress)
+    finally:
+        progress.done()
+    stages = record["skin_skull"]
+    print(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
+          f"table {record['table']['name']} {args.sex} {args.build}")  # fmt: skip
+    for st in stages:
+        print(f"  after {st['stage']:<16} skin inside bone {st['area_inside_bone_mm2']:>8.0f} mm2, "
+              f"max depth {st['max_depth_inside_bone_mm']:.1f} mm")  # fmt: skip
+    for note in record["notes"]:
+        print(f"note: {note}")
+    v = record["versus_true_skin"]
+    print(f"versus the true skin of this CT (face, {v['vertices']} vertices): mean |d| {v['mean_abs_mm']} mm, "
+          f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm "
+          f"(one-directional, vertex-weighted; see reconstruction.json)")  # fmt: skip
+    print(f"wrote {args.out}/reconstruction.ply, .obj, skull_landmarks.mrk.json, skin_targets.mrk.json, "
+          f"reconstruction.json" + ("" if args.no_preview else ", preview.png"))  # fmt: skip
+    print(f"total {record['timings_s']['total']:.1f} s")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from facerecon.resources import resource_path
 
     sample = resource_path("samples", "vhf", "vhf_head_1mm.mha")
     print(f"sample: {sample} (Visible Human Female head CT, public domain; see CREDIT.md beside it)")
-    ns = build_parser().parse_args(["extract", str(sample), "--out", str(args.out)])
-    return _cmd_extract(ns)
+    print("step 1/2: extract skin and skull")
+    rc = _cmd_extract(build_parser().parse_args(["extract", str(sample), "--out", str(args.out / "extract")]))
+    if rc:
+        return rc
+    print("step 2/2: reconstruct the face from the sample's skull landmarks, Rhine & Moore F normal")
+    return _cmd_reconstruct(build_parser().parse_args([
+        "reconstruct", str(sample), "--out", str(args.out / "reconstruct"), "--sex", "F",
+        "--landmarks", str(resource_path("samples", "vhf", "skull_landmarks.mrk.json")),
+        "--guides", str(resource_path("samples", "vhf", "guides.json")),
+    ]))  # fmt: skip
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -104,10 +167,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"extract": _cmd_extract, "demo": _cmd_demo, "bench": _cmd_bench}
+    from facerecon.fitting.hints import GuideError
+    from facerecon.fitting.landmarks import LandmarkError
+    from facerecon.fitting.reconstruct import ReconstructionError
+    from facerecon.fitting.tables import TableError
+    from facerecon.fitting.warp import WarpError
+
+    handlers = {"extract": _cmd_extract, "reconstruct": _cmd_reconstruct, "demo": _cmd_demo, "bench": _cmd_bench}
+    user_errors = (VolumeError, SurfaceError, CliError, LandmarkError, TableError, WarpError, ReconstructionError,
+                   GuideError)  # fmt: skip
     try:
         return handlers[args.command](args)
-    except (VolumeError, SurfaceError, CliError) as exc:
+    except user_errors as exc:
         print(f"facerecon: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:

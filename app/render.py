@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+
 from facerecon.volume.mesh import Mesh, atomic_write_bytes
 
 SKIN_RGB = (0.93, 0.76, 0.65)
@@ -95,3 +96,36 @@ def _write_png(image: np.ndarray, path: Path) -> None:
     writer.Write()
     png = numpy_support.vtk_to_numpy(writer.GetResult()).tobytes()
     atomic_write_bytes(path, [png])
+
+
+def render_reconstruction(
+    recon: Mesh, skull: Mesh, true_skin: Mesh | None, path: str | Path, *, title: str = "", window_size=(1400, 1300)
+) -> Path:
+    """2 × 2 panel: the reconstruction front and left; over the skull (front); over the true skin (left)."""
+    path = Path(path)
+    plotter = _plotter((2, 2), window_size)
+    try:
+        recon_pv, skull_pv = to_pyvista(recon, normals=False), to_pyvista(skull, normals=False)
+        truth_pv = to_pyvista(true_skin, normals=False) if true_skin is not None else None
+        lo, hi = recon.vertices.min(0), recon.vertices.max(0)
+        centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+        panels = [
+            ((0, 0), "front", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
+            ((0, 1), "left", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
+            ((1, 0), "front", "over the skull", [(skull_pv, BONE_RGB, 1.0), (recon_pv, SKIN_RGB, 0.4)]),
+        ]
+        if truth_pv is not None:
+            panels.append(((1, 1), "left", "over the true skin (blue)",
+                           [(truth_pv, (0.35, 0.55, 0.95), 1.0), (recon_pv, SKIN_RGB, 0.55)]))  # fmt: skip
+        for (r, c), view, label, meshes in panels:
+            plotter.subplot(r, c)
+            plotter.set_background("#1d232b")
+            for mesh, colour, opacity in meshes:
+                plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
+            plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
+            _set_view(plotter, centre, radius * 0.8, view)
+        image = plotter.screenshot(return_img=True)
+    finally:
+        plotter.close()
+    _write_png(image, path)
+    return path

@@ -12,6 +12,7 @@ import csv
 from dataclasses import dataclass
 
 import numpy as np
+
 from facerecon.resources import resource_path
 from facerecon.volume.mesh import Mesh
 
@@ -64,6 +65,8 @@ class ExtraSkullPoints:
     points_lps: np.ndarray  # (M, 3) on the skull
     depth_mm: np.ndarray  # (M,)
     arcs: list[str]
+    ray_origins: np.ndarray  # every ray cast onto the skull (K, 3), hits and misses, for benchmarking
+    ray_directions: np.ndarray
 
 
 def extra_skull_points(skull_caster: RayCaster, skull_points: dict[str, np.ndarray], depths: dict[str, float],
@@ -83,7 +86,7 @@ def extra_skull_points(skull_caster: RayCaster, skull_points: dict[str, np.ndarr
     if len(jaw) == 4:
         centres["mandible"] = np.mean(jaw, axis=0)
     radius = float(np.ptp(skull.vertices, axis=0).max()) * 1.5
-    names, pts, dep, arcs = [], [], [], []
+    names, pts, dep, arcs, ray_o, ray_d = [], [], [], [], [], []
     for arc in load_arcs():
         centre = centres.get(arc.part)
         ends = [arc.start, arc.end]
@@ -98,6 +101,8 @@ def extra_skull_points(skull_caster: RayCaster, skull_points: dict[str, np.ndarr
         ts = np.arange(1, arc.points + 1) / (arc.points + 1)
         dirs = _path(a, b, via, ts)
         hits = skull_caster.first_hit(centre + dirs * radius, -dirs)
+        ray_o.append(centre + dirs * radius)
+        ray_d.append(-dirs)
         for k, (t, ok) in enumerate(zip(ts, hits.hit, strict=True)):
             if not ok:
                 notes.append(f"arc {arc.name} point {k + 1}: ray missed the skull")
@@ -106,7 +111,8 @@ def extra_skull_points(skull_caster: RayCaster, skull_points: dict[str, np.ndarr
             pts.append(centre + dirs[k] * radius - dirs[k] * hits.distance[k])
             dep.append((1 - t) * named_depth[arc.start] + t * named_depth[arc.end])
             arcs.append(arc.name)
-    return ExtraSkullPoints(names, np.array(pts).reshape(-1, 3), np.array(dep), arcs), notes
+    rays = (np.vstack(ray_o) if ray_o else np.zeros((0, 3)), np.vstack(ray_d) if ray_d else np.zeros((0, 3)))
+    return ExtraSkullPoints(names, np.array(pts).reshape(-1, 3), np.array(dep), arcs, *rays), notes
 
 
 def skin_partners(warped_skin: Mesh, template_skin: Mesh, skull_points: np.ndarray, normals: np.ndarray, *,
@@ -119,3 +125,8 @@ def skin_partners(warped_skin: Mesh, template_skin: Mesh, skull_points: np.ndarr
     caster = RayCaster(warped_skin)
     hits = caster.first_hit(skull_points - behind_mm * normals, normals)
     return hits.points(template_skin), hits.hit
+
+
+def partner_rays(skull_points: np.ndarray, normals: np.ndarray, *, behind_mm: float = 20.0):
+    """The rays :func:`skin_partners` casts (origins, directions), for benchmarks."""
+    return skull_points - behind_mm * normals, normals

@@ -11,10 +11,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from facerecon.volume.mesh import Mesh
 from scipy.spatial import cKDTree
 
-from .extra import extra_skull_points, skin_partners
+from facerecon.volume.mesh import Mesh
+
+from .extra import extra_skull_points, partner_rays, skin_partners
 from .frame import head_frame
 from .geometry import ClosestPoint, RayCaster, smoothed_normals
 from .hints import Guides, HintOptions, apply_hints
@@ -28,6 +29,10 @@ HINTED_SKIN_ONLY = ("al_L", "al_R", "prn", "ch_L", "ch_R")
 
 class ReconstructionError(ValueError):
     """Inputs that cannot give a reconstruction (too few landmarks, unknown exclusions, ...)."""
+
+
+class NoLandmarksError(ReconstructionError):
+    """Reconstruction asked for without landmarks while automatic landmarks are not available."""
 
 
 class SkullContext:
@@ -69,7 +74,25 @@ class Reconstruction:
     stages: list[dict[str, Any]]
     notes: list[str]
     timings: dict[str, float]
+    # The final warp's pairs and the aligned template, so one moved landmark re-warps without redoing the rest.
+    pair_names: list[str] = field(default_factory=list)
+    pairs_source: np.ndarray | None = None
+    pairs_target: np.ndarray | None = None
+    aligned_template: Mesh | None = None
+    rays: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    first_warp_skin: Mesh | None = None
 
+
+def rewarp(result: Reconstruction, name: str, target_lps: np.ndarray) -> Mesh:
+    """The skin after moving the skin target of landmark `name` (e.g. after the user drags its skull point)."""
+    if result.pairs_source is None or result.aligned_template is None:
+        raise ReconstructionError("this reconstruction keeps no warp pairs to re-fit")
+    if name not in result.pair_names:
+        raise ReconstructionError(f"{name!r} is not one of the warp's landmarks")
+    dst = result.pairs_target.copy()
+    dst[result.pair_names.index(name)] = target_lps
+    warp = ThinPlateWarp(result.pairs_source, dst, names=result.pair_names)
+    return Mesh(warp(result.aligned_template.vertices), result.aligned_template.faces)
 
 def vertex_areas(mesh: Mesh) -> np.ndarray:
     """(V,) one third of the area of the triangles around each vertex (mm²)."""
@@ -184,6 +207,8 @@ def reconstruct(
     t = time.perf_counter()
     frame = head_frame(landmarks.subset(ids))
     extra_info: dict[str, Any] = {"count": 0, "points": []}
+    rays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    first_skin = skin
     src, dst, pair_names = p, q, list(ids)
     if options.extra_landmarks:
         pts, arc_notes = extra_skull_points(ctx.caster, dict(zip(ids, s, strict=True)),
@@ -193,6 +218,7 @@ def reconstruct(
             n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
             q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
             p_e, ok = skin_partners(skin, base, pts.points_lps, n_e)
+            rays = {"skull": (pts.ray_origins, pts.ray_directions), "skin": partner_rays(pts.points_lps, n_e)}
             # Keep partners that are hit and not on top of an existing source landmark.
             if np.any(ok):
                 gap = cKDTree(p).query(np.where(ok[:, None], p_e, 0.0))[0]
@@ -258,4 +284,5 @@ def reconstruct(
     extra_info["head_frame"] = {"left": frame.left.round(5).tolist(), "anterior": frame.anterior.round(5).tolist(),
                                 "superior": frame.superior.round(5).tolist()}  # fmt: skip
     return Reconstruction(skin, landmarks.subset(ids), skin_targets, depths, extra_info, hint_report, stages, notes,
-                          {k: round(v, 4) for k, v in timings.items()})  # fmt: skip
+                          {k: round(v, 4) for k, v in timings.items()}, list(pair_names), src, dst, base, rays,
+                          first_skin)  # fmt: skip

@@ -10,9 +10,6 @@ from pathlib import Path
 import numpy as np
 import pydicom
 import pytest
-from facerecon.volume import MissingExtraError, Volume, VolumeError
-from facerecon.volume import dicom as dicom_mod
-from facerecon.volume.dicom import read_dicom_series, write_dicom_series
 from pydicom.data import get_testdata_file
 from pydicom.dataset import Dataset
 from pydicom.pixels import get_decoder, get_encoder
@@ -26,6 +23,9 @@ from pydicom.uid import (
     generate_uid,
 )
 
+from facerecon.volume import MissingExtraError, Volume, VolumeError
+from facerecon.volume import dicom as dicom_mod
+from facerecon.volume.dicom import read_dicom_series, write_dicom_series
 from tests.phantoms import head_phantom, rotation
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"

@@ -12,9 +12,9 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 import pytest
+
 from facerecon.volume import Volume, VolumeError, formats
 from facerecon.volume.io import load_volume
-
 from tests.phantoms import head_phantom, rotation
 
 try:  # written in parallel (volume/dicom.py); the battery picks it up as soon as it exists

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
+
 from facerecon.volume import SurfaceError, Volume
 from facerecon.volume.mesh import read_ply, write_ply
 from facerecon.volume.surfaces import (
@@ -15,8 +17,6 @@ from facerecon.volume.surfaces import (
     outward_fraction,
     smooth,
 )
-from scipy.spatial import cKDTree
-
 from tests.phantoms import AIR_HU, BONE_HU, SOFT_HU, head_phantom
 
 
