@@ -9,8 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from facerecon.volume.mesh import Mesh
 from scipy.spatial import cKDTree
+
+from facerecon.volume.mesh import Mesh
 
 
 @dataclass

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from facerecon.volume import Volume
 
 AIR_HU = -1000.0

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from facerecon.cli import main
 from facerecon.progress import TerminalProgress
 from facerecon.volume.formats import write_metaimage
