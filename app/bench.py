@@ -18,7 +18,79 @@ TARGETS = {
     "pipeline_total_s_max": 8.0,
     "isosurface_vs_skimage_min": 5.0,
     "load_peak_memory": "<= 2 x volume + 300 MB",
+    "rays_vs_bruteforce_min": 100.0,
+    "extra_landmark_insertion_s_max": 0.1,
+    "refit_build_s_max": 1.0,
+    "refit_one_landmark_s_max": 0.05,
 }
+
+
+def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float], dict]:
+    """Fit timings on the bundled sample with its reference landmarks, ray casting against brute force, and the
+    reconstruction's distance to the true skin of the same CT."""
+    import numpy as np
+
+    from facerecon.fitting.extra import skin_partners
+    from facerecon.fitting.geometry import ClosestPoint, RayCaster, brute_force_first_hit
+    from facerecon.fitting.hints import load_guides
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.fitting.reconstruct import ReconstructOptions, SkullContext, reconstruct, rewarp
+    from facerecon.fitting.tables import load_table
+    from facerecon.fitting.template import load_template
+    from facerecon.reconstruct import versus_true_skin
+    from facerecon.resources import resource_path
+    from facerecon.volume.io import load_volume
+    from facerecon.volume.surfaces import extract_surfaces
+
+    seconds: dict[str, float] = {}
+    ratios: dict[str, float] = {}
+    sample = resource_path("samples", "vhf")
+    volume = load_volume(sample / "vhf_head_1mm.mha")
+    surfaces = extract_surfaces(volume)
+    landmarks = read_markups(sample / "skull_landmarks.mrk.json")
+    guides = load_guides(sample / "guides.json")
+    template, table = load_template(), load_table("rhine1984")
+    seconds["skull_context_build"], ctx = _median_time(lambda: SkullContext(surfaces.skull), 1)
+    options = ReconstructOptions(sex="F", build="normal")
+    seconds["reconstruct_fit"], result = _median_time(
+        lambda: reconstruct(ctx, landmarks, template, table, options, guides), repeat
+    )
+    slender = ReconstructOptions(sex="F", build="slender")
+    seconds["refit_build"], _ = _median_time(lambda: reconstruct(ctx, landmarks, template, table, slender, guides),
+                                             repeat)  # fmt: skip
+    name = "pog"
+    moved = result.pairs_target[result.pair_names.index(name)] + np.array([0.0, -2.0, 0.0])
+    seconds["refit_one_landmark"], _ = _median_time(lambda: rewarp(result, name, moved), max(5, repeat))
+
+    # Ray casting of the extra-landmark step: Embree against every-ray-every-triangle on the same meshes and rays.
+    skull_o, skull_d = result.rays["skull"]
+    skin_o, skin_d = result.rays["skin"]
+    warped = result.first_warp_skin
+    caster = ctx.caster
+
+    def embree_rays():
+        caster.first_hit(skull_o, skull_d)
+        RayCaster(warped).first_hit(skin_o, skin_d)  # the skin's tree is rebuilt after every warp: counted
+
+    seconds["rays_embree"], _ = _median_time(embree_rays, max(5, repeat))
+    def brute_rays():
+        brute_force_first_hit(surfaces.skull, skull_o, skull_d)
+        brute_force_first_hit(warped, skin_o, skin_d)
+
+    seconds["rays_bruteforce"], _ = _median_time(brute_rays, 1)
+    ratios["rays_vs_bruteforce"] = seconds["rays_bruteforce"] / seconds["rays_embree"]
+    n_e = skin_d
+    pts = skin_o + 20.0 * n_e
+    seconds["extra_landmark_insertion"] = result.timings["extra_landmarks"]
+    seconds["skin_partner_rays"], _ = _median_time(lambda: skin_partners(warped, result.aligned_template, pts, n_e),
+                                                   max(5, repeat))  # fmt: skip
+    truth = versus_true_skin(result.mesh, template.region, template.region_names, ClosestPoint(surfaces.skin))
+    info = {"rays": {"skull": int(len(skull_o)), "skin": int(len(skin_o)),
+                     "skull_triangles": surfaces.skull.n_triangles, "skin_triangles": warped.n_triangles},
+            "versus_true_skin": truth, "extra_landmarks": result.extra["count"],
+            "skin_skull": [{k: st[k] for k in ("stage", "area_inside_bone_mm2", "max_depth_inside_bone_mm")}
+                           for st in result.stages]}  # fmt: skip
+    return seconds, ratios, info
 
 
 def find_data_dir(data_dir: str | Path | None) -> Path:
@@ -95,11 +167,16 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         if values:
             seconds[f"extract.{key}"] = statistics.median(values)
 
+    print("reconstruction on the bundled sample ...")
+    rec_seconds, rec_ratios, rec_info = bench_reconstruction(repeat)
+    seconds.update(rec_seconds)
+    ratios.update(rec_ratios)
     result = {
         "seconds": {k: round(v, 4) for k, v in seconds.items()},
         "ratios": {k: round(v, 2) for k, v in ratios.items()},
         "memory_mb": memory,
         "counts": counts,
+        "reconstruction": rec_info,
         "targets": TARGETS,
         "input": str(dicom),
         "shape_kji": list(volume.hu.shape),
@@ -118,6 +195,17 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
           f"isosurface_vs_skimage >= {TARGETS['isosurface_vs_skimage_min']} -> "
           f"{'met' if ratios['isosurface_vs_skimage'] >= TARGETS['isosurface_vs_skimage_min'] else 'MISSED'}; "
           f"memory -> {'met' if memory['load_peak'] <= memory['load_peak_limit'] else 'MISSED'}")  # fmt: skip
+    checks = [
+        ("rays_vs_bruteforce >= 100", ratios["rays_vs_bruteforce"] >= TARGETS["rays_vs_bruteforce_min"]),
+        ("extra_landmark_insertion <= 0.1 s",
+         seconds["extra_landmark_insertion"] <= TARGETS["extra_landmark_insertion_s_max"]),
+        ("refit_build <= 1 s", seconds["refit_build"] <= TARGETS["refit_build_s_max"]),
+        ("refit_one_landmark <= 0.05 s", seconds["refit_one_landmark"] <= TARGETS["refit_one_landmark_s_max"]),
+    ]  # fmt: skip
+    print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
+    v = rec_info["versus_true_skin"]
+    print(f"sample reconstruction vs its true skin (face regions): mean |d| {v['mean_abs_mm']} mm, "
+          f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm")  # fmt: skip
     if json_path:
         write_json(json_path, result)
         print(f"wrote {json_path}")
