@@ -13,9 +13,9 @@ feature    rule             what it does
 nose_width paper            al at the aperture's widest points + 5 mm lateral on each side (Caucasoid)
 nose_tip   krogman          prn on the extension of the nasal spine, 3 × spine length beyond the
                             mid-philtrum depth marker (Krogman, in Taylor 2001 p. 443)
-nose_tip   rynn2010         prn (0.83·Y − 3.5) mm anterior of the rhinion–subspinale line and (0.9·X − 2) mm
-                            below nasion; X = nasion–acanthion, Y = rhinion–subspinale (Rynn et al. 2010;
-                            facerecon's reading of the regressions, see domain notes)
+nose_tip   rynn2010         prn (0.9·X − 2) mm below nasion and (0.83·Y − 3.5) mm in front of the
+                            rhinion–subspinale line at that height; X = nasion–acanthion, Y = rhinion–subspinale
+                            (Rynn et al. 2010; facerecon's reading of the regressions, see domain notes)
 mouth      paper            ch horizontally at the canine / first premolar junctions
 mouth      stephan2003      mouth width = 1.32 × intercanine width (Stephan & Henneberg 2003), centred
 lips       paper            sd and id skin targets vertically at the upper / lower enamel-root transitions;
@@ -157,13 +157,11 @@ def apply_hints(
         x = float(np.linalg.norm(s["n"] - g["nasal_spine_tip"]))
         y = float(np.linalg.norm(s["na"] - s["a"]))
         line = (s["a"] - s["na"]) / y
-        normal = np.array([0.0, 1.0, 0.0]) - line * line[1]  # anterior, perpendicular to the rhinion-subspinale line
-        normal /= np.linalg.norm(normal)
         superior = s["n"][2] - (0.9 * x - 2.0)
-        # point on the line at that height, then (0.83 Y - 3.5) mm along the perpendicular
+        # the rhinion-subspinale line at the pronasale's height, then (0.83 Y - 3.5) mm straight forward
         k = (superior - s["na"][2]) / line[2] if abs(line[2]) > 1e-6 else 0.0
-        base = s["na"] + k * line
-        tip = base + (0.83 * y - 3.5) * normal
+        anterior = (s["na"] + k * line)[1] + (0.83 * y - 3.5)
+        tip = np.array([0.0, anterior, superior])
         move("prn", np.array([0.0, tip[1], tip[2]], object), "nose_tip:rynn2010",
              f"X={x:.1f} mm, Y={y:.1f} mm")  # fmt: skip
 
