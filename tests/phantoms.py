@@ -86,6 +86,7 @@ def head_phantom(
     air_hu: float = AIR_HU,
     table: bool = True,
     debris: bool = True,
+    wire: bool = False,
     dtype: type = np.int16,
 ) -> HeadPhantom:
     """Build the phantom on an (optionally oblique, anisotropic) grid; `scale` shrinks it for fast tests."""
@@ -130,6 +131,21 @@ def head_phantom(
                 continue  # specks sit inside the head, as bone fragments or calcifications would
             speck = _ramp(np.linalg.norm(pts - c, axis=-1) - 2.5 * scale, w)
             values = np.where(speck > 0, np.maximum(values, SOFT_HU + (BONE_HU - SOFT_HU) * speck), values)
+    if wire:
+        # A 2.4 mm metal wire lying on the skin along the left side of the head, as on the VHF scalp.
+        from scipy.spatial import cKDTree
+
+        t = np.linspace(-0.9, 0.9, 4000) * np.pi / 2
+        u = np.stack([np.cos(t) * 0.8, -np.cos(t) * 0.6, np.sin(t)], axis=1)  # directions on the left-front side
+        u /= np.linalg.norm(u / skin.axes, axis=1, keepdims=True)  # scaled onto the ellipsoid
+        normals = u / skin.axes**2
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        curve = skin.center + u + 1.2 * scale * normals  # the wire's axis, one radius outside the skin
+        d_skin = skin.distance(pts)
+        near = np.abs(d_skin) < 8.0 * scale
+        dist, _ = cKDTree(curve).query(pts[near])
+        tube = _ramp(dist - 1.2 * scale, w)
+        values[near] = np.maximum(values[near], air_hu + (2500.0 - air_hu) * tube)
     values = np.rint(values).astype(dtype) if np.issubdtype(dtype, np.integer) else values.astype(dtype)
     vol = Volume(values, spacing_arr, origin, direction, meta={"source": "head_phantom", "format": "phantom"})
     return HeadPhantom(vol, skin, skull_outer, skull_inner, jaw_outer, jaw_inner)

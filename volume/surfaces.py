@@ -252,21 +252,28 @@ def keep_largest(mesh: Mesh) -> tuple[Mesh, dict[str, Any]]:
     return mesh.submesh(regions == best), info
 
 
-def keep_large_pieces(mesh: Mesh, *, min_fraction: float) -> tuple[Mesh, dict[str, Any], list[Mesh]]:
-    """Pieces with at least `min_fraction` of the largest piece's triangles (cranium, a separate mandible).
+def keep_large_pieces(
+    mesh: Mesh, *, min_fraction: float, min_volume_fraction: float = 0.005
+) -> tuple[Mesh, dict[str, Any], list[Mesh]]:
+    """Bulky pieces: at least `min_fraction` of the largest piece's triangles and `min_volume_fraction` of the
+    largest enclosed volume (cranium, a separate mandible). A wire has many triangles but encloses almost nothing.
 
     Returns the kept mesh, a summary, and the dropped pieces (largest first, at most 50) for later use.
     """
     regions = mesh.face_regions()
     counts = np.bincount(regions)
-    keep = counts >= min_fraction * counts[0]
+    volumes = piece_volumes(mesh, regions)
+    keep = (counts >= min_fraction * counts[0]) & (volumes >= min_volume_fraction * volumes.max())
+    keep[int(np.argmax(counts))] |= not keep.any()
     info = {
         "pieces_found": int(counts.size),
         "pieces_kept": int(keep.sum()),
         "min_piece_fraction": min_fraction,
+        "min_volume_fraction": min_volume_fraction,
         "pieces": _pieces_summary(mesh, regions, keep),
     }
-    return mesh.submesh(keep[regions]), info, _split_pieces(mesh, regions, np.flatnonzero(~keep)[:50])
+    dropped_ids = [r for r in np.argsort(-counts, kind="stable") if not keep[r]][:50]
+    return mesh.submesh(keep[regions]), info, _split_pieces(mesh, regions, np.array(dropped_ids, dtype=np.int64))
 
 
 def _split_pieces(mesh: Mesh, regions: np.ndarray, wanted: np.ndarray) -> list[Mesh]:
@@ -428,9 +435,21 @@ def extract_surfaces(
         results[name] = small
         if name == "skull" and remove_foreign_objects:
             report(base + 0.4, "erasing wires and pins on the skin")
+            # Thin wires break into fragments at the bone level (partial volume); midway between soft tissue and
+            # bone they are whole, while the skull is still one large piece.
+            dense_level = 0.5 * (thresholds.soft_mode + level) if thresholds.soft_mode is not None else level
+            if dense_level != level:
+                dense = isosurface(volume, dense_level)
+                regions = dense.face_regions()
+                counts = np.bincount(regions)
+                volumes = piece_volumes(dense, regions)
+                bulky = volumes >= 0.005 * volumes.max()
+                small = [r for r in np.argsort(-counts, kind="stable") if not bulky[r]][:50]
+                dropped = _split_pieces(dense, regions, np.array(small, dtype=np.int64))
             skin_volume, info["foreign_objects"] = inpaint_foreign_objects(
                 volume, dropped, skin_level=thresholds.skin
             )
+            info["foreign_objects"]["detection_level"] = round(float(dense_level), 1)
             lap("foreign_objects")
     report(1.0, "surfaces done")
     info["timings_s"] = timings

@@ -137,6 +137,22 @@ def test_padding_value_does_not_pull_the_air_mode(phantom):
     assert th.air_mode == pytest.approx(AIR_HU, abs=5)
 
 
+def test_wire_on_the_skin_is_erased():
+    """A metal wire lying on the skin: dropped from the skull as debris and erased from the skin surface."""
+    ph = head_phantom(scale=0.6, spacing=(1.2, 1.0, 1.4), wire=True, debris=False, table=False)
+    tol = 0.5 * ph.volume.spacing.min()
+    with_wire = extract_surfaces(ph.volume, target_triangles=60_000, remove_foreign_objects=False)
+    assert np.abs(ph.skin.distance(with_wire.skin.vertices)).max() > 2.0  # the wire bulges out of the skin
+    clean = extract_surfaces(ph.volume, target_triangles=60_000)
+    assert clean.info["foreign_objects"]["objects_removed"] == 1
+    err = np.abs(ph.skin.distance(clean.skin.vertices))
+    # Where the wire lay the skin is re-interpolated from its surroundings: within one (largest) voxel edge;
+    # elsewhere it is untouched: the band the wire touched is a few % of this small head's skin.
+    assert err.max() < ph.volume.spacing.max(), err.max()
+    assert np.percentile(err, 90) < tol
+    assert skull_distance(ph, clean.skull.vertices, clean.thresholds.bone).max() < tol
+
+
 def test_smoothing_keeps_the_shape(small_phantom):
     raw, _ = keep_largest(isosurface(small_phantom.volume, choose_thresholds(small_phantom.volume).skin))
     sm = smooth(raw, iterations=15)
