@@ -13,7 +13,13 @@ from facerecon.extract import scaled
 from facerecon.fitting.geometry import ClosestPoint
 from facerecon.fitting.hints import HintOptions, load_guides
 from facerecon.fitting.landmarks import LandmarkError, read_markups, write_markups
-from facerecon.fitting.reconstruct import NoLandmarksError, ReconstructOptions, SkullContext, reconstruct
+from facerecon.fitting.reconstruct import (
+    NoLandmarksError,
+    ReconstructOptions,
+    SkullContext,
+    check_exclusions,
+    reconstruct,
+)
 from facerecon.fitting.tables import load_table
 from facerecon.fitting.template import load_template
 from facerecon.provenance import environment, hash_input, sha256_file, write_json
@@ -84,6 +90,7 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None) ->
             f"{job.input}: automatic skull landmarks are not available yet; pass --landmarks FILE.mrk.json "
             "(3D Slicer markups, LPS) with the skull landmarks of this CT"
         )
+    check_exclusions(job.exclude)
     landmarks = read_markups(job.landmarks)
     guides = load_guides(job.guides) if job.guides else None
     table = load_table(job.table, csv_path=job.table_csv)

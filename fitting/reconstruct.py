@@ -135,6 +135,14 @@ def skin_skull_check(
     return out
 
 
+def check_exclusions(exclude: tuple[str, ...]) -> None:
+    """Raise if `exclude` names landmarks that are not in the catalogue (ids like ``zy_L`` or bases like ``zy``)."""
+    catalogue = load_catalogue()
+    unknown = [e for e in exclude if e not in catalogue and e not in {c.base for c in catalogue.values()}]
+    if unknown:
+        raise ReconstructionError(f"--exclude names unknown landmarks: {', '.join(unknown)}")
+
+
 def reconstruct(
     ctx: SkullContext,
     landmarks: LandmarkSet,
@@ -154,9 +162,7 @@ def reconstruct(
     t0 = time.perf_counter()
     notes: list[str] = []
     catalogue = load_catalogue()
-    unknown = [e for e in options.exclude if e not in catalogue and e not in {c.base for c in catalogue.values()}]
-    if unknown:
-        raise ReconstructionError(f"--exclude names unknown landmarks: {', '.join(unknown)}")
+    check_exclusions(options.exclude)
     excluded = {i for i in skull_landmark_ids() if i in options.exclude or catalogue[i].base in options.exclude}
     ids = []
     for i in skull_landmark_ids():
