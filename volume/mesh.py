@@ -92,11 +92,19 @@ _PLY_TYPES = {
 }  # fmt: skip
 
 
+def _default_mode() -> int:
+    """The permission bits a plainly created file gets here (0666 less the umask); mkstemp would give 0600."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_bytes(path: str | Path, chunks: list[bytes]) -> None:
     """Write `chunks` to `path` through a temporary file in the same folder and an atomic rename."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     try:
+        os.fchmod(fd, _default_mode())
         with os.fdopen(fd, "wb") as fh:
             for chunk in chunks:
                 fh.write(chunk)
