@@ -104,7 +104,7 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None) ->
     if progress:
         progress(0.72, "fitting the template")
     t = time.perf_counter()
-    ctx = SkullContext(surfaces.skull)
+    ctx = SkullContext(surfaces.skull, volume=volume, bone_level=surfaces.thresholds.bone)
     timings["skull_context"] = time.perf_counter() - t
     options = ReconstructOptions(sex=job.sex, build=job.build, exclude=job.exclude, allow_fallback=job.allow_fallback,
                                  normal_radius_mm=job.normal_radius_mm, extra_landmarks=job.extra_landmarks,

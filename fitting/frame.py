@@ -1,8 +1,9 @@
 """A head frame from skull landmarks: left, anterior and superior unit axes in LPS.
 
 Used to express the hint guides (frontal view: horizontal = left-right, vertical = superior) and to lay out the
-automatic extra landmarks. Left comes from the bilateral pairs, anterior from the ear region towards the nasion,
-superior completes a right-handed frame.
+automatic extra landmarks. Left comes from the bilateral pairs; anterior runs along the Frankfort horizontal
+(supraglenoid points, just above the porions, to the suborbital points) when those are defined, else from the ear
+region towards the nasion; superior is perpendicular to both.
 """
 
 from __future__ import annotations
@@ -56,12 +57,16 @@ def head_frame(landmarks: LandmarkSet) -> HeadFrame:
     front = next((n for n in ("n", "g", "na", "a", "pog") if n in landmarks), None)
     if front is None:
         raise ValueError("a head frame needs an anterior midline landmark (n, g, na, a or pog)")
-    back_names = [f"{b}_{s}" for b in ("sg", "mp", "zy", "go") for s in "LR" if f"{b}_{s}" in landmarks]
-    if back_names:
-        centre = np.mean([landmarks[n] for n in back_names], axis=0)
-    else:  # midpoints of whatever pairs exist lie behind the anterior midline landmarks
-        centre = np.mean([(landmarks[b + "_L"] + landmarks[b + "_R"]) / 2 for b in pairs], axis=0)
-    anterior = landmarks[front] - centre
+    if all(n in landmarks for n in ("or_L", "or_R", "sg_L", "sg_R")):
+        # Frankfort horizontal: orbitale (~ or) in front, porion just below the supraglenoid point (sg) behind.
+        anterior = (landmarks["or_L"] + landmarks["or_R"] - landmarks["sg_L"] - landmarks["sg_R"]) / 2
+    else:
+        back_names = [f"{b}_{s}" for b in ("sg", "mp", "zy", "go") for s in "LR" if f"{b}_{s}" in landmarks]
+        if back_names:
+            centre = np.mean([landmarks[n] for n in back_names], axis=0)
+        else:  # midpoints of whatever pairs exist lie behind the anterior midline landmarks
+            centre = np.mean([(landmarks[b + "_L"] + landmarks[b + "_R"]) / 2 for b in pairs], axis=0)
+        anterior = landmarks[front] - centre
     anterior -= (anterior @ left) * left
     anterior /= np.linalg.norm(anterior)
     superior = np.cross(anterior, left)

@@ -11,9 +11,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from facerecon.volume.mesh import Mesh
+from facerecon.volume.model import Volume
 
 from .extra import extra_skull_points, partner_rays, skin_partners
 from .frame import head_frame
@@ -36,10 +38,17 @@ class NoLandmarksError(ReconstructionError):
 
 
 class SkullContext:
-    """Acceleration structures on one skull mesh (LPS mm), built once."""
+    """Acceleration structures on one skull mesh (LPS mm), built once.
 
-    def __init__(self, skull: Mesh):
+    With the CT (`volume`, `bone_level`) the skin–skull check asks the scan itself whether a skin vertex lies in
+    bone; without it, the sign of the distance to the skull surface decides (unreliable in the nasal cavity and
+    other places where the bone surface is open or folded).
+    """
+
+    def __init__(self, skull: Mesh, *, volume: Volume | None = None, bone_level: float | None = None):
         self.skull = skull
+        self.volume = volume
+        self.bone_level = bone_level
         self.caster = RayCaster(skull)
         self.closest = ClosestPoint(skull)
         self.face_tree = cKDTree(skull.vertices[skull.faces].mean(1))
@@ -111,17 +120,35 @@ def skin_skull_check(
     region: np.ndarray | None = None,
     region_names: dict[int, str] | None = None,
 ) -> dict[str, Any]:
-    """Where the skin lies inside the bone or closer than `clearance_mm` to it: areas, depth, places."""
+    """Where the skin lies inside the bone or closer than `clearance_mm` to it: areas, depth, places.
+
+    Only skin over the skull counts: the neck region is left out (it lies over the spine and past the scan's end),
+    and so are vertices farther than `reach_mm` from the bone, whose inside/outside sign would mean nothing.
+    """
+    reach_mm = 40.0
     signed, _, _ = ctx.closest.signed(skin.vertices)
+    method = "sign of the distance to the skull surface"
+    if ctx.volume is not None and ctx.bone_level is not None:
+        ijk = ctx.volume.lps_to_index(skin.vertices)
+        hu = ndimage.map_coordinates(ctx.volume.hu, ijk[:, ::-1].T, order=1, mode="constant",
+                                     cval=float(ctx.volume.hu.min()))  # fmt: skip
+        signed = np.where(hu >= ctx.bone_level, -np.abs(signed), np.abs(signed))
+        method = f"CT value at the vertex >= bone level {ctx.bone_level:.0f}"
     area = vertex_areas(skin)
-    inside = signed < 0
-    close = signed < clearance_mm
-    worst = np.argsort(signed)[:5]
+    considered = np.abs(signed) < reach_mm
+    if region is not None and region_names:
+        neck = [c for c, n in region_names.items() if n == "neck"]
+        considered &= ~np.isin(region, neck)
+    inside = (signed < 0) & considered
+    close = (signed < clearance_mm) & considered
+    worst = [i for i in np.argsort(signed) if considered[i]][:5]
     out: dict[str, Any] = {
         "area_inside_bone_mm2": round(float(area[inside].sum()), 1),
         f"area_within_{clearance_mm:g}mm_mm2": round(float(area[close].sum()), 1),
         "vertices_inside_bone": int(inside.sum()),
-        "max_depth_inside_bone_mm": round(float(max(0.0, -signed.min())), 2),
+        "max_depth_inside_bone_mm": round(float(max(0.0, -signed[considered].min(initial=0.0))), 2),
+        "considered": "all regions but the neck, within 40 mm of the bone",
+        "inside_test": method,
         "worst": [{"vertex": int(i), "signed_mm": round(float(signed[i]), 2),
                    "lps_mm": skin.vertices[i].round(1).tolist(),
                    **({"region": region_names.get(int(region[i]), str(region[i]))} if region is not None
