@@ -82,8 +82,9 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     n_e = skin_d
     pts = skin_o + 20.0 * n_e
     seconds["extra_landmark_insertion"] = result.timings["extra_landmarks"]
-    seconds["skin_partner_rays"], _ = _median_time(lambda: skin_partners(warped, result.aligned_template, pts, n_e),
-                                                   max(5, repeat))  # fmt: skip
+    seconds["skin_partner_rays"], _ = _median_time(
+        lambda: skin_partners(warped, result.aligned_template, pts, n_e, pts), max(5, repeat)
+    )
     truth = versus_true_skin(result.mesh, template.region, template.region_names, ClosestPoint(surfaces.skin))
     info = {"rays": {"skull": int(len(skull_o)), "skin": int(len(skin_o)),
                      "skull_triangles": surfaces.skull.n_triangles, "skin_triangles": warped.n_triangles},

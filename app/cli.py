@@ -75,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _cmd_extract(args: argparse.Namespace) -> int:
+def _cmd_extract(args: argparse.Namespace, keep: dict | None = None) -> int:
     from facerecon.extract import ExtractOptions, run_extract
     from facerecon.progress import TerminalProgress
 
@@ -89,7 +89,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     )
     progress = TerminalProgress("extract")
     try:
-        record = run_extract(args.input, args.out, options, progress=progress)
+        record = run_extract(args.input, args.out, options, progress=progress, keep=keep)
     finally:
         progress.done()
     th = record["thresholds"]
@@ -102,7 +102,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_reconstruct(args: argparse.Namespace) -> int:
+def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
     from facerecon.fitting.hints import HintOptions
     from facerecon.progress import TerminalProgress
     from facerecon.reconstruct import ReconstructJob, run_reconstruct
@@ -117,7 +117,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     )  # fmt: skip
     progress = TerminalProgress("reconstruct")
     try:
-        record = run_reconstruct(job, progress=progress)
+        record = run_reconstruct(job, progress=progress, prepared=prepared)
     finally:
         progress.done()
     stages = record["skin_skull"]
@@ -144,7 +144,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     sample = resource_path("samples", "vhf", "vhf_head_1mm.mha")
     print(f"sample: {sample} (Visible Human Female head CT, public domain; see CREDIT.md beside it)")
     print("step 1/2: extract skin and skull")
-    rc = _cmd_extract(build_parser().parse_args(["extract", str(sample), "--out", str(args.out / "extract")]))
+    keep: dict = {}
+    rc = _cmd_extract(build_parser().parse_args(["extract", str(sample), "--out", str(args.out / "extract")]), keep)
     if rc:
         return rc
     print("step 2/2: reconstruct the face from the sample's skull landmarks, Rhine & Moore F normal")
@@ -152,7 +153,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         "reconstruct", str(sample), "--out", str(args.out / "reconstruct"), "--sex", "F",
         "--landmarks", str(resource_path("samples", "vhf", "skull_landmarks.mrk.json")),
         "--guides", str(resource_path("samples", "vhf", "guides.json")),
-    ]))  # fmt: skip
+    ]), prepared=keep["prepared"])  # fmt: skip
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

@@ -33,7 +33,7 @@ def scaled(progress: Progress | None, lo: float, hi: float) -> Progress | None:
 
 def run_extract(
     input_path: str | Path, out_dir: str | Path, options: ExtractOptions = ExtractOptions(), *,
-    progress: Progress | None = None,
+    progress: Progress | None = None, keep: dict | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Load `input_path`, extract skin and skull, write them with ``extract.json`` and ``preview.png``.
 
@@ -102,6 +102,8 @@ def run_extract(
     write_json(out / "extract.json", record)
     if progress:
         progress(1.0, "done")
+    if keep is not None:  # for a following reconstruct in the same process
+        keep["prepared"] = (volume, surfaces)
     return record
 
 

@@ -81,8 +81,12 @@ def write_obj(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, path: Path, comme
     atomic_write_bytes(path, [("\n".join(lines) + "\n").encode("ascii")])
 
 
-def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None) -> dict[str, Any]:
-    """Everything `facerecon reconstruct` does; returns the record written to ``reconstruction.json``."""
+def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, prepared=None) -> dict[str, Any]:
+    """Everything `facerecon reconstruct` does; returns the record written to ``reconstruction.json``.
+
+    `prepared` may pass ``(volume, surfaces)`` already computed from the same input with default extraction
+    parameters (the demo extracts first), so the CT is not read and segmented twice.
+    """
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     if job.landmarks is None:
@@ -96,11 +100,14 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None) ->
     table = load_table(job.table, csv_path=job.table_csv)
     template = load_template()
 
-    volume = load_volume(job.input, series_uid=job.series_uid, progress=scaled(progress, 0.0, 0.2))
-    timings["load"] = time.perf_counter() - t0
-    t = time.perf_counter()
-    surfaces = extract_surfaces(volume, progress=scaled(progress, 0.2, 0.7))
-    timings["extract"] = time.perf_counter() - t
+    if prepared is None:
+        volume = load_volume(job.input, series_uid=job.series_uid, progress=scaled(progress, 0.0, 0.2))
+        timings["load"] = time.perf_counter() - t0
+        t = time.perf_counter()
+        surfaces = extract_surfaces(volume, progress=scaled(progress, 0.2, 0.7))
+        timings["extract"] = time.perf_counter() - t
+    else:
+        volume, surfaces = prepared
     if progress:
         progress(0.72, "fitting the template")
     t = time.perf_counter()

@@ -115,16 +115,25 @@ def extra_skull_points(skull_caster: RayCaster, skull_points: dict[str, np.ndarr
     return ExtraSkullPoints(names, np.array(pts).reshape(-1, 3), np.array(dep), arcs, *rays), notes
 
 
-def skin_partners(warped_skin: Mesh, template_skin: Mesh, skull_points: np.ndarray, normals: np.ndarray, *,
-                  behind_mm: float = 20.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def skin_partners(warped_skin: Mesh, template_skin: Mesh, skull_points: np.ndarray, normals: np.ndarray,
+                  targets: np.ndarray, *, behind_mm: float = 20.0,
+                  max_correction_mm: float = 15.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Template skin points whose warped positions lie on each depth ray (skull point along its normal).
 
-    The ray starts `behind_mm` inside the bone so a skin that currently cuts into the skull is still found.
-    Returns (M, 3) template points (NaN where the ray misses) and the hit mask.
+    The ray starts `behind_mm` inside the bone so a skin that currently cuts into the skull is still found. A hit
+    counts only where the ray leaves the skin outwards (the skin's normal along the ray: not the inside of a lip or
+    the mouth) and the warp needs to move it by at most `max_correction_mm` to reach its target; anything else
+    would fold the skin. Returns (M, 3) template points (NaN where unusable) and the mask of usable ones.
     """
     caster = RayCaster(warped_skin)
     hits = caster.first_hit(skull_points - behind_mm * normals, normals)
-    return hits.points(template_skin), hits.hit
+    ok = hits.hit.copy()
+    face_normals = warped_skin.face_normals()[np.maximum(hits.triangle, 0)]
+    ok &= np.einsum("ij,ij->i", face_normals, normals) > 0.3
+    ok &= np.linalg.norm(hits.points(warped_skin) - targets, axis=1) <= max_correction_mm
+    points = hits.points(template_skin)
+    points[~ok] = np.nan
+    return points, ok
 
 
 def partner_rays(skull_points: np.ndarray, normals: np.ndarray, *, behind_mm: float = 20.0):

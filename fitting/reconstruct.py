@@ -250,9 +250,9 @@ def reconstruct(
         if len(pts.names):
             n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
             q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
-            p_e, ok = skin_partners(skin, base, pts.points_lps, n_e)
+            p_e, ok = skin_partners(skin, base, pts.points_lps, n_e, q_e)
             rays = {"skull": (pts.ray_origins, pts.ray_directions), "skin": partner_rays(pts.points_lps, n_e)}
-            # Keep partners that are hit and not on top of an existing source landmark.
+            # Keep partners that are usable and not on top of an existing source landmark.
             if np.any(ok):
                 gap = cKDTree(p).query(np.where(ok[:, None], p_e, 0.0))[0]
                 ok &= gap > 2.0

@@ -43,7 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SOURCE = REPO / ".." / "shared" / "data" / "template-ict-head"
 DEFAULT_OUT = REPO / "resources" / "template"
 
-TEMPLATE_VERSION = "ict-skin-1.0"
+TEMPLATE_VERSION = "ict-skin-1.1"
 SKIN_VERTEX_END = 11248  # ICT: face 0-9408, head and neck 9409-11247; mouth socket, eyes, gums, teeth... follow
 FACE_VERTEX_END = 9409  # material M_Face; 9409-11247 is M_BackHead
 EXPRESSIONS = ("jawOpen", "mouthSmile_L", "mouthSmile_R", "eyeBlink_L", "eyeBlink_R")
@@ -367,13 +367,14 @@ def place_landmarks(head: Head, ears: np.ndarray) -> None:
              "eyebrow point (17-26)", "profile-extreme", g)  # fmt: skip
     n = head.profile_deepest(v[g], v[prn])
     head.put("n", v[n], "deepest midline vertex behind the chord g-prn (the nasofrontal angle)", "profile-deepest", n)
-    s_tr = v[n, 2] + (v[n, 2] - head.points["sn"][2])
+    # Facial-thirds canon, as on the skull (scripts/place_vhf_landmarks.py): hairline-glabella = glabella-subnasale.
+    s_tr = v[g, 2] + (v[g, 2] - head.points["sn"][2])
     mid = head.midline
     front_seam = mid[~head.is_face_material[mid] & (v[mid, 1] < 0) & (v[mid, 2] > v[n, 2])]
     seam_above_n = v[front_seam, 2].min() - v[n, 2]
-    head.put("tr", head.profile_at_height(s_tr), "midline profile at the height S(n) + (S(n) - S(sn)): forehead height "
-             "= nose height (neoclassical canon; the bald template has no hairline, the ICT texture seam lies "
-             f"{seam_above_n:.0f} mm above n, too high)", "profile-height")  # fmt: skip
+    head.put("tr", head.profile_at_height(s_tr), "midline profile at the height S(g) + (S(g) - S(sn)): upper facial "
+             "third = middle third (facial-thirds canon, the same rule as on the sample skull; the bald template has "
+             f"no hairline, the ICT texture seam lies {seam_above_n:.0f} mm above n)", "profile-height")  # fmt: skip
     s_na = v[n, 2] + NASAL_BONE_FRACTION * (v[prn, 2] - v[n, 2])
     head.put("na", head.profile_at_height(s_na), f"nasal dorsum at {NASAL_BONE_FRACTION:.0%} of the height from n to "
              "prn (end of the nasal bones)", "profile-height")  # fmt: skip

@@ -181,8 +181,11 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     proc = subprocess.run([str(exe), "demo", "--out", str(tmp_path / "demo")], capture_output=True, text=True,
                           timeout=300, cwd=tmp_path)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    record = json.loads((tmp_path / "demo" / "extract.json").read_text())
+    record = json.loads((tmp_path / "demo" / "extract" / "extract.json").read_text())
     assert record["input"]["path"].endswith("vhf_head_1mm.mha")
     # Quadric decimation stops within a few triangles of the target.
     assert all(199_000 <= record[s]["triangles"] <= 200_000 for s in ("skin", "skull"))
     assert -550 < record["thresholds"]["skin_hu"] < -350 and 300 < record["thresholds"]["bone_hu"] < 500
+    recon = json.loads((tmp_path / "demo" / "reconstruct" / "reconstruction.json").read_text())
+    assert recon["landmarks_file"]["path"].endswith("skull_landmarks.mrk.json")
+    assert "versus the true skin" in proc.stdout and "% within 2.5 mm" in proc.stdout

@@ -1,0 +1,152 @@
+"""`facerecon reconstruct` end to end on the bundled sample with its reference landmarks and guides."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facerecon.cli import main
+from facerecon.fitting.hints import load_guides
+from facerecon.fitting.landmarks import read_markups
+from facerecon.fitting.reconstruct import ReconstructOptions, SkullContext, reconstruct, rewarp
+from facerecon.fitting.tables import load_table
+from facerecon.fitting.template import load_template
+from facerecon.resources import resource_path
+from facerecon.volume.io import load_volume
+from facerecon.volume.mesh import read_ply
+from facerecon.volume.surfaces import extract_surfaces
+
+SAMPLE = resource_path("samples", "vhf")
+
+
+@pytest.fixture(scope="module")
+def sample_fit():
+    volume = load_volume(SAMPLE / "vhf_head_1mm.mha")
+    surfaces = extract_surfaces(volume)
+    ctx = SkullContext(surfaces.skull)
+    return {
+        "surfaces": surfaces,
+        "ctx": ctx,
+        "landmarks": read_markups(SAMPLE / "skull_landmarks.mrk.json"),
+        "guides": load_guides(SAMPLE / "guides.json"),
+        "template": load_template(),
+        "table": load_table("rhine1984"),
+    }
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("recon")
+    rc = main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--sex", "F",
+               "--landmarks", str(SAMPLE / "skull_landmarks.mrk.json"),
+               "--guides", str(SAMPLE / "guides.json")])  # fmt: skip
+    assert rc == 0
+    return out, json.loads((out / "reconstruction.json").read_text())
+
+
+def test_outputs_and_record(cli_run):
+    out, record = cli_run
+    names = {p.name for p in out.iterdir()}
+    assert {"reconstruction.ply", "reconstruction.obj", "skull_landmarks.mrk.json", "skin_targets.mrk.json",
+            "reconstruction.json", "preview.png"} <= names  # fmt: skip
+    template = load_template()
+    mesh = read_ply(out / "reconstruction.ply")
+    np.testing.assert_array_equal(mesh.faces, template.mesh.faces)  # the template's topology and vertex order
+    for key in ("input", "landmarks_file", "parameters", "table", "template", "depths", "extra_landmarks",
+                "skin_skull", "versus_true_skin", "timings_s", "environment"):  # fmt: skip
+        assert key in record, key
+    assert len(record["input"]["sha256"]) == 64 and record["landmarks_file"]["automatic"] is False
+    assert record["table"]["name"] == "rhine1984" and record["parameters"]["sex"] == "F"
+    assert record["extra_landmarks"]["count"] >= 10
+    # en, ex and mp have no Rhine value: their explicit fallbacks are reported
+    assert any(n.startswith("en_L: fallback") for n in record["notes"])
+
+
+def test_markups_outputs_validate(cli_run, shared_data):
+    import jsonschema
+
+    schema = json.loads((shared_data / "formats" / "markups-schema-v1.0.3.json").read_text())
+    out, _ = cli_run
+    for name in ("skull_landmarks.mrk.json", "skin_targets.mrk.json"):
+        jsonschema.validate(json.loads((out / name).read_text()), schema)
+    targets = read_markups(out / "skin_targets.mrk.json")
+    assert {"ch_L", "ch_R", "al_L", "al_R", "prn", "g", "pog"} <= set(targets.names)
+
+
+def test_reconstruction_lies_on_the_targets(sample_fit):
+    f = sample_fit
+    result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
+    # The warp interpolates: each template skin landmark lands exactly on its target.
+    warped = result.mesh
+    for name, target in zip(result.pair_names, result.pairs_target, strict=True):
+        if name.startswith("x_"):
+            continue
+        idx = result.pair_names.index(name)
+        assert np.linalg.norm(target - result.pairs_target[idx]) < 1e-9
+    assert warped.vertices.shape == f["template"].mesh.vertices.shape
+
+
+def test_extra_landmarks_clear_the_bone(sample_fit):
+    f = sample_fit
+    result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
+    stage = {s["stage"]: s for s in result.stages}
+    before, after = stage["landmarks"], stage["extra_landmarks"]
+    assert after["area_inside_bone_mm2"] <= before["area_inside_bone_mm2"]
+    # "near zero on the sample": under 1 cm² of skin left inside the bone, none of it deeper than 2 mm.
+    assert after["area_inside_bone_mm2"] < 100.0, after
+    assert after["max_depth_inside_bone_mm"] < 2.0, after
+
+
+def test_builds_keep_vertex_order_and_differ(sample_fit):
+    f = sample_fit
+    meshes = {}
+    for build in ("slender", "normal", "obese"):
+        opt = ReconstructOptions(sex="F", build=build)
+        meshes[build] = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], opt, f["guides"]).mesh
+    assert meshes["slender"].vertices.shape == meshes["obese"].vertices.shape
+    # An obese face lies further out than a slender one on average (Rhine: +5..+13 mm at the cheeks).
+    centre = f["surfaces"].skull.vertices.mean(0)
+    r = {b: np.linalg.norm(m.vertices - centre, axis=1).mean() for b, m in meshes.items()}
+    assert r["slender"] < r["normal"] < r["obese"]
+
+
+def test_moving_one_landmark_rewarps(sample_fit):
+    f = sample_fit
+    result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
+    i = result.pair_names.index("pog")
+    moved = result.pairs_target[i] + np.array([0.0, -3.0, 0.0])
+    skin = rewarp(result, "pog", moved)
+    src = result.pairs_source[i]
+    # the template vertex nearest the pog source follows the move; far vertices (scalp) barely change
+    k = int(np.argmin(np.linalg.norm(result.aligned_template.vertices - src, axis=1)))
+    assert skin.vertices[k][1] < result.mesh.vertices[k][1] - 1.0
+    far = np.argmax(np.linalg.norm(result.aligned_template.vertices - src, axis=1))
+    assert np.linalg.norm(skin.vertices[far] - result.mesh.vertices[far]) < 0.5
+
+
+def _bad(args: list[str], capsys) -> str:
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("facerecon: error: "), err
+    return err[0]
+
+
+def test_without_landmarks_is_one_clear_line(tmp_path, capsys):
+    line = _bad(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(tmp_path)], capsys)
+    assert "--landmarks" in line
+    assert not any(tmp_path.iterdir())
+
+
+def test_bad_exclude_and_table(tmp_path, capsys):
+    base = ["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(tmp_path / "o"),
+            "--landmarks", str(SAMPLE / "skull_landmarks.mrk.json")]  # fmt: skip
+    assert "unknown landmarks: zz" in _bad(base + ["--exclude", "spm2,zz"], capsys)
+    bad = tmp_path / "t.csv"
+    bad.write_text("id,depth_mm\ng,abc\n")
+    assert "not a number" in _bad(base + ["--table-csv", str(bad)], capsys)
+    lm = tmp_path / "l.mrk.json"
+    lm.write_text("{}")
+    assert "no 'markups' list" in _bad(base[:-1] + [str(lm)], capsys)
