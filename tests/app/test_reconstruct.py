@@ -26,7 +26,7 @@ SAMPLE = resource_path("samples", "vhf")
 def sample_fit():
     volume = load_volume(SAMPLE / "vhf_head_1mm.mha")
     surfaces = extract_surfaces(volume)
-    ctx = SkullContext(surfaces.skull)
+    ctx = SkullContext(surfaces.skull, volume=volume, bone_level=surfaces.thresholds.bone)
     return {
         "surfaces": surfaces,
         "ctx": ctx,
@@ -93,11 +93,14 @@ def test_extra_landmarks_clear_the_bone(sample_fit):
     f = sample_fit
     result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
     stage = {s["stage"]: s for s in result.stages}
-    before, after = stage["landmarks"], stage["extra_landmarks"]
-    assert after["area_inside_bone_mm2"] <= before["area_inside_bone_mm2"]
-    # "near zero on the sample": under 1 cm² of skin left inside the bone, none of it deeper than 2 mm.
-    assert after["area_inside_bone_mm2"] < 100.0, after
-    assert after["max_depth_inside_bone_mm"] < 2.0, after
+    assert all(s["inside_test"].startswith("CT value") for s in result.stages)
+    before, extra, final = stage["landmarks"], stage["extra_landmarks"], stage["hints"]
+    # The 38 landmarks alone leave square centimetres of skin inside the bone (paper Fig. 6a); the extra landmarks
+    # remove most of it, and the refined fit leaves "near zero": under 1 cm², nowhere deeper than 2 mm.
+    assert before["area_inside_bone_mm2"] > 1000.0, before
+    assert extra["area_inside_bone_mm2"] < 0.2 * before["area_inside_bone_mm2"], extra
+    assert final["area_inside_bone_mm2"] < 100.0, final
+    assert final["max_depth_inside_bone_mm"] < 2.0, final
 
 
 def test_builds_keep_vertex_order_and_differ(sample_fit):

@@ -166,9 +166,11 @@ def test_region_labels_cover_all_vertices(template, lm):
     lips = v[template.region_mask("lips")]
     assert lips[:, 2].min() > lm["me"][2] and lips[:, 2].max() < lm["sn"][2], "lips must lie between sn and me"
     nearest = lambda p: int(np.argmin(np.linalg.norm(v - p, axis=1)))  # noqa: E731
-    expect = {"prn": "nose", "ls": "lips", "li": "lips", "tr": "face", "g": "face", "me": "face"}
-    for k, region in expect.items():
-        assert template.region_names[int(r[nearest(lm[k])])] == region, k
+    # tr is "identified with the hairline": it sits where the face region meets the scalp.
+    expect = {"prn": {"nose"}, "ls": {"lips"}, "li": {"lips"}, "tr": {"face", "scalp"}, "g": {"face"},
+              "me": {"face"}}  # fmt: skip
+    for k, regions in expect.items():
+        assert template.region_names[int(r[nearest(lm[k])])] in regions, k
     neck = v[template.region_mask("neck")]
     assert neck[:, 2].max() < lm["ch_L"][2], "the neck stays below the mouth"
     scalp = v[template.region_mask("scalp")]
