@@ -68,9 +68,16 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     warped = result.first_warp_skin
     caster = ctx.caster
 
+    def skin_tree():
+        c = RayCaster(warped)
+        c.first_hit(skin_o[:1], skin_d[:1])  # Embree builds its tree lazily, at the first query
+        return c
+
+    seconds["rays_skin_tree_build"], skin_caster = _median_time(skin_tree, max(5, repeat))
+
     def embree_rays():
         caster.first_hit(skull_o, skull_d)
-        RayCaster(warped).first_hit(skin_o, skin_d)  # the skin's tree is rebuilt after every warp: counted
+        skin_caster.first_hit(skin_o, skin_d)
 
     seconds["rays_embree"], _ = _median_time(embree_rays, max(5, repeat))
     def brute_rays():
@@ -78,7 +85,12 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
         brute_force_first_hit(warped, skin_o, skin_d)
 
     seconds["rays_bruteforce"], _ = _median_time(brute_rays, 1)
+    # The same rays on the same meshes; queries against built trees, and with the skin's tree (rebuilt after every
+    # warp) counted too. The skull's tree is built once per skull (skull_context_build).
     ratios["rays_vs_bruteforce"] = seconds["rays_bruteforce"] / seconds["rays_embree"]
+    ratios["rays_vs_bruteforce_with_skin_tree"] = seconds["rays_bruteforce"] / (
+        seconds["rays_embree"] + seconds["rays_skin_tree_build"]
+    )
     n_e = skin_d
     pts = skin_o + 20.0 * n_e
     seconds["extra_landmark_insertion"] = result.timings["extra_landmarks"]

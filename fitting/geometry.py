@@ -49,8 +49,8 @@ class RayCaster:
         self.mesh = mesh
         self.shift = mesh.vertices.mean(0) if len(mesh.vertices) else np.zeros(3)
         self._scene = rtcore_scene.EmbreeScene()
-        triangles = (mesh.vertices - self.shift)[mesh.faces].astype(np.float32)
-        self._geometry = mesh_construction.TriangleMesh(self._scene, triangles)
+        vertices = (mesh.vertices - self.shift).astype(np.float32)
+        self._geometry = mesh_construction.TriangleMesh(self._scene, vertices, mesh.faces.astype(np.int32))
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """Nearest intersection along each ray (origins (N, 3), directions (N, 3), not necessarily unit)."""
