@@ -28,6 +28,17 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _direction(text: str) -> tuple[str, tuple[float, float, float]]:
+    name, _, vec = text.partition("=")
+    try:
+        xyz = tuple(float(c) for c in vec.split(","))
+    except ValueError:
+        xyz = ()
+    if not name or len(xyz) != 3 or not any(xyz):
+        raise argparse.ArgumentTypeError(f"expected ID=X,Y,Z with a non-zero LPS vector, got {text!r}")
+    return name, xyz  # type: ignore[return-value]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerecon",
@@ -62,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--nose-tip", choices=("krogman", "rynn2010"), default="krogman", help="nose tip rule")
     rc.add_argument("--mouth", choices=("paper", "stephan2003"), default="paper", help="mouth width rule")
     rc.add_argument("--normal-radius", type=float, default=5.0, help="mm over which skull normals are averaged")
+    rc.add_argument("--direction", action="append", default=[], metavar="ID=X,Y,Z", type=_direction,
+                    help="depth direction of one landmark in LPS instead of the skull normal (repeatable)")
     rc.add_argument("--series", metavar="UID", help="DICOM SeriesInstanceUID to use")
     rc.add_argument("--no-preview", action="store_true", help="skip preview.png")
 
@@ -113,6 +126,7 @@ def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
         exclude=tuple(e.strip() for e in args.exclude.split(",") if e.strip()), allow_fallback=not args.no_fallback,
         hints=None if args.no_hints else HintOptions(nose_tip=args.nose_tip, mouth=args.mouth),
         extra_landmarks=not args.no_extra, normal_radius_mm=args.normal_radius, series_uid=args.series,
+        direction_overrides=dict(args.direction),
         preview=not args.no_preview,
     )  # fmt: skip
     progress = TerminalProgress("reconstruct")

@@ -46,6 +46,7 @@ class ReconstructJob:
     hints: HintOptions | None = HintOptions()
     extra_landmarks: bool = True
     normal_radius_mm: float = 5.0
+    direction_overrides: dict | None = None
     series_uid: str | None = None
     preview: bool = True
 
@@ -115,7 +116,7 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
     timings["skull_context"] = time.perf_counter() - t
     options = ReconstructOptions(sex=job.sex, build=job.build, exclude=job.exclude, allow_fallback=job.allow_fallback,
                                  normal_radius_mm=job.normal_radius_mm, extra_landmarks=job.extra_landmarks,
-                                 hints=job.hints)  # fmt: skip
+                                 hints=job.hints, direction_overrides=dict(job.direction_overrides or {}))  # fmt: skip
     t = time.perf_counter()
     result = reconstruct(ctx, landmarks, template, table, options, guides)
     timings["reconstruct"] = time.perf_counter() - t
@@ -159,6 +160,7 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
         "parameters": {
             "sex": job.sex, "build": job.build, "exclude": list(job.exclude), "allow_fallback": job.allow_fallback,
             "normal_radius_mm": job.normal_radius_mm, "extra_landmarks": job.extra_landmarks,
+            "direction_overrides": dict(job.direction_overrides or {}),
             "hints": None if job.hints is None else job.hints.__dict__, "series_uid": job.series_uid,
             "thresholds": surfaces.thresholds.as_dict(), "skull_triangles": surfaces.skull.n_triangles,
         },  # fmt: skip

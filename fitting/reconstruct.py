@@ -199,6 +199,9 @@ def reconstruct(
             notes.append(f"{i}: {'undefined' if i in landmarks.names else 'absent'} in the landmark file; not used")
             continue
         ids.append(i)
+    unknown_dirs = [k for k in options.direction_overrides if k not in ids]
+    if unknown_dirs:
+        raise ReconstructionError(f"--direction names landmarks not used in this fit: {', '.join(unknown_dirs)}")
     if len(ids) < 4:
         raise ReconstructionError(f"only {len(ids)} usable skull landmarks ({', '.join(ids)}); at least 4 are needed")
 

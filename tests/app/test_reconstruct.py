@@ -153,3 +153,15 @@ def test_bad_exclude_and_table(tmp_path, capsys):
     lm = tmp_path / "l.mrk.json"
     lm.write_text("{}")
     assert "no 'markups' list" in _bad(base[:-1] + [str(lm)], capsys)
+
+
+def test_direction_override_changes_only_that_target(sample_fit):
+    f = sample_fit
+    base = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), None)
+    opt = ReconstructOptions(direction_overrides={"pog": (0.0, -1.0, 0.0)})
+    moved = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], opt, None)
+    assert moved.depths["pog"]["normal"] == [0.0, -1.0, 0.0] and "overridden" in moved.depths["pog"]["source"]
+    s = f["landmarks"]["pog"]
+    expected = s + moved.depths["pog"]["depth_mm"] * np.array([0.0, -1.0, 0.0])
+    np.testing.assert_allclose(moved.skin_targets["pog"], expected, atol=1e-9)
+    np.testing.assert_allclose(moved.skin_targets["g"], base.skin_targets["g"], atol=1e-9)
