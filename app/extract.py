@@ -74,7 +74,10 @@ def run_extract(
         t = time.perf_counter()
         from facerecon.render import render_skull_in_skin
 
-        render_skull_in_skin(surfaces.skin, surfaces.skull, out / "preview.png", title=Path(input_path).name)
+        render_skull_in_skin(surfaces.skin, surfaces.skull, out / "preview.png", title=Path(input_path).name,
+                             provenance={"Software": "facerecon extract", "Source": " ".join(comment),
+                                         "Comment": f"skin {surfaces.thresholds.skin:.1f} HU, "
+                                                    f"bone {surfaces.thresholds.bone:.1f} HU; frame LPS"})  # fmt: skip
         timings["preview"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     record = {

@@ -147,7 +147,9 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
         from facerecon.render import render_reconstruction
 
         render_reconstruction(result.mesh, surfaces.skull, surfaces.skin, out / "preview.png",
-                              title=f"{job.input.name} {job.sex} {job.build}")  # fmt: skip
+                              title=f"{job.input.name} {job.sex} {job.build}",
+                              provenance={"Software": "facerecon reconstruct",
+                                          "Source": "; ".join(comments)})  # fmt: skip
         timings["preview"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     record = {

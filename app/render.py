@@ -54,7 +54,8 @@ def _set_view(plotter, centre: np.ndarray, radius: float, view: str) -> None:
 
 
 def render_skull_in_skin(
-    skin: Mesh, skull: Mesh, path: str | Path, *, title: str = "", window_size=(1400, 760), skin_opacity=0.35
+    skin: Mesh, skull: Mesh, path: str | Path, *, title: str = "", window_size=(1400, 760), skin_opacity=0.35,
+    provenance: dict[str, str] | None = None,
 ) -> Path:
     """Front and left views of the skull inside a translucent skin, written atomically as PNG."""
     path = Path(path)
@@ -76,11 +77,12 @@ def render_skull_in_skin(
         image = plotter.screenshot(return_img=True)
     finally:
         plotter.close()
-    _write_png(image, path)
+    _write_png(image, path, provenance)
     return path
 
 
-def _write_png(image: np.ndarray, path: Path) -> None:
+def _write_png(image: np.ndarray, path: Path, text: dict[str, str] | None = None) -> None:
+    """PNG through VTK, atomically; `text` goes into tEXt chunks (provenance, readable with any PNG tool)."""
     from vtkmodules.util import numpy_support
     from vtkmodules.vtkCommonDataModel import vtkImageData
     from vtkmodules.vtkIOImage import vtkPNGWriter
@@ -93,13 +95,16 @@ def _write_png(image: np.ndarray, path: Path) -> None:
     writer = vtkPNGWriter()
     writer.SetInputData(data)
     writer.WriteToMemoryOn()
+    for key, value in (text or {}).items():
+        writer.AddText(key, value)
     writer.Write()
     png = numpy_support.vtk_to_numpy(writer.GetResult()).tobytes()
     atomic_write_bytes(path, [png])
 
 
 def render_reconstruction(
-    recon: Mesh, skull: Mesh, true_skin: Mesh | None, path: str | Path, *, title: str = "", window_size=(1400, 1300)
+    recon: Mesh, skull: Mesh, true_skin: Mesh | None, path: str | Path, *, title: str = "", window_size=(1400, 1300),
+    provenance: dict[str, str] | None = None,
 ) -> Path:
     """2 × 2 panel: the reconstruction front and left; over the skull (front); over the true skin (left)."""
     path = Path(path)
@@ -127,5 +132,5 @@ def render_reconstruction(
         image = plotter.screenshot(return_img=True)
     finally:
         plotter.close()
-    _write_png(image, path)
+    _write_png(image, path, provenance)
     return path

@@ -189,3 +189,11 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     recon = json.loads((tmp_path / "demo" / "reconstruct" / "reconstruction.json").read_text())
     assert recon["landmarks_file"]["path"].endswith("skull_landmarks.mrk.json")
     assert "versus the true skin" in proc.stdout and "% within 2.5 mm" in proc.stdout
+
+
+def test_preview_records_its_provenance(tmp_path, phantom_mha):
+    out = tmp_path / "out"
+    assert main(["extract", str(phantom_mha), "--out", str(out), "--triangles", "5000"]) == 0
+    data = (out / "preview.png").read_bytes()
+    sha = hashlib.sha256(phantom_mha.read_bytes()).hexdigest()
+    assert b"tEXtSoftware\x00facerecon extract" in data and sha.encode() in data
