@@ -78,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--series", metavar="UID", help="DICOM SeriesInstanceUID to use")
     rc.add_argument("--no-preview", action="store_true", help="skip preview.png")
 
+    ev = sub.add_parser("evaluate", help="compare a reconstruction with the true skin of its CT")
+    ev.add_argument("folder", type=Path, help="a reconstruction folder (written by facerecon reconstruct)")
+    ev.add_argument("--truth", type=Path, help="the CT holding the true face (default: the one reconstructed)")
+
     de = sub.add_parser("demo", help="the main job on the bundled sample CT (Visible Human Female head)")
     de.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
 
@@ -152,6 +156,30 @@ def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from facerecon.evaluate import run_evaluate
+    from facerecon.progress import TerminalProgress
+
+    progress = TerminalProgress("evaluate")
+    try:
+        m = run_evaluate(args.folder, truth=args.truth, progress=progress)
+    finally:
+        progress.done()
+    print(f"face, reconstruction -> true skin ({m['sign']}):")
+    print(f"  {m['within_2_5mm_pct']:.1f} % within 2.5 mm, {m['within_5mm_pct']:.1f} % within 5 mm, "
+          f"mean |d| {m['mean_abs_mm']:.2f} mm, mean signed {m['mean_signed_mm']:+.2f} mm, "
+          f"RMS {m['rms_mm']:.2f} mm, Hausdorff {m['hausdorff_mm']:.1f} mm")  # fmt: skip
+    t = m["truth_to_reconstruction"]
+    print(f"  true skin -> reconstruction: {t['within_2_5mm_pct']:.1f} % within 2.5 mm, "
+          f"mean |d| {t['mean_abs_mm']:.2f} mm")  # fmt: skip
+    for name, r in m["regions"].items():
+        if r.get("n"):
+            print(f"  {name:<9} {r['within_2_5mm_pct']:5.1f} % within 2.5 mm, "
+                  f"mean signed {r['mean_signed_mm']:+6.2f} mm")  # fmt: skip
+    print(f"wrote {args.folder}/metrics.json, error_map.ply, distances.csv")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from facerecon.resources import resource_path
 
@@ -188,7 +216,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from facerecon.fitting.tables import TableError
     from facerecon.fitting.warp import WarpError
 
-    handlers = {"extract": _cmd_extract, "reconstruct": _cmd_reconstruct, "demo": _cmd_demo, "bench": _cmd_bench}
+    handlers = {"extract": _cmd_extract, "reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate,
+                "demo": _cmd_demo, "bench": _cmd_bench}  # fmt: skip
     user_errors = (VolumeError, SurfaceError, CliError, LandmarkError, TableError, WarpError, ReconstructionError,
                    GuideError)  # fmt: skip
     try:

@@ -103,15 +103,6 @@ def rewarp(result: Reconstruction, name: str, target_lps: np.ndarray) -> Mesh:
     warp = ThinPlateWarp(result.pairs_source, dst, names=result.pair_names)
     return Mesh(warp(result.aligned_template.vertices), result.aligned_template.faces)
 
-def vertex_areas(mesh: Mesh) -> np.ndarray:
-    """(V,) one third of the area of the triangles around each vertex (mm²)."""
-    a = 0.5 * np.linalg.norm(mesh.face_normals(unit=False), axis=1)
-    out = np.zeros(len(mesh.vertices))
-    for c in range(3):
-        np.add.at(out, mesh.faces[:, c], a / 3.0)
-    return out
-
-
 def skin_skull_check(
     ctx: SkullContext,
     skin: Mesh,
@@ -134,7 +125,7 @@ def skin_skull_check(
                                      cval=float(ctx.volume.hu.min()))  # fmt: skip
         signed = np.where(hu >= ctx.bone_level, -np.abs(signed), np.abs(signed))
         method = f"CT value at the vertex >= bone level {ctx.bone_level:.0f}"
-    area = vertex_areas(skin)
+    area = skin.vertex_areas()
     considered = np.abs(signed) < reach_mm
     if region is not None and region_names:
         neck = [c for c, n in region_names.items() if n == "neck"]

@@ -57,6 +57,14 @@ class Mesh:
             np.add.at(vn, self.faces[:, c], fn)
         return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
+    def vertex_areas(self) -> np.ndarray:
+        """(V,) one third of the area (mm²) of the triangles around each vertex; they sum to :meth:`area`."""
+        a = 0.5 * np.linalg.norm(self.face_normals(unit=False), axis=1)
+        out = np.zeros(len(self.vertices))
+        for c in range(3):
+            np.add.at(out, self.faces[:, c], a / 3.0)
+        return out
+
     def area(self) -> float:
         """Surface area in mm²."""
         return float(0.5 * np.linalg.norm(self.face_normals(unit=False), axis=1).sum())

@@ -165,3 +165,28 @@ def test_direction_override_changes_only_that_target(sample_fit):
     expected = s + moved.depths["pog"]["depth_mm"] * np.array([0.0, -1.0, 0.0])
     np.testing.assert_allclose(moved.skin_targets["pog"], expected, atol=1e-9)
     np.testing.assert_allclose(moved.skin_targets["g"], base.skin_targets["g"], atol=1e-9)
+
+
+def test_evaluate_writes_metrics_map_and_csv(cli_run, capsys):
+    import csv
+
+    out, _ = cli_run
+    assert main(["evaluate", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("mean_abs_mm", "rms_mm", "median_abs_mm", "p90_abs_mm", "p95_abs_mm", "hausdorff_mm",
+                "within_2_5mm_pct", "within_5mm_pct", "regions", "landmarks", "direction", "sign"):  # fmt: skip
+        assert key in metrics, key
+    assert set(metrics["regions"]) == {"forehead", "orbits", "nose", "cheeks", "mouth", "chin", "jaw"}
+    assert {r["id"] for r in metrics["landmarks"]} >= {"g", "pog", "zy_L"}
+    with (out / "distances.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["x", "y", "z", "signed_mm", "region"]
+    assert len(rows) == len(read_ply(out / "reconstruction.ply").vertices)
+    face = [float(r["signed_mm"]) for r in rows if r["region"] != "outside"]
+    assert np.mean(np.abs(face)) == pytest.approx(metrics["mean_abs_mm"], rel=0.25)  # vertex vs area weighting
+    assert b"property uchar red" in (out / "error_map.ply").read_bytes()[:2000]
+    assert "within 2.5 mm" in capsys.readouterr().out
+
+
+def test_evaluate_bad_folder(tmp_path, capsys):
+    assert "not a reconstruction folder" in _bad(["evaluate", str(tmp_path)], capsys)

@@ -1,0 +1,186 @@
+"""Comparing a reconstruction with the true skin of the same CT: exact signed distances both ways, the face
+region and its sub-regions from the skull landmarks, and the true tissue depth at each landmark.
+
+Sign convention everywhere: **positive = the reconstruction lies outside the true skin** (too thick); for the
+truth → reconstruction direction the sign is expressed the same way (a true-skin point inside the reconstruction
+counts positive), so both directions read alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from facerecon.volume.mesh import Mesh
+
+from .frame import HeadFrame, head_frame
+from .geometry import ClosestPoint, RayCaster
+from .landmarks import LandmarkSet
+
+REGIONS = ("forehead", "orbits", "nose", "cheeks", "mouth", "chin", "jaw")
+SIGN_NOTE = "positive = reconstruction outside the true skin (too thick), negative = inside (too thin)"
+
+
+def _mean(landmarks: LandmarkSet, frame: HeadFrame, names: list[str], axis: int) -> float | None:
+    vals = [frame.coords(landmarks[n][None])[0, axis] for n in names if n in landmarks]
+    return float(np.mean(vals)) if vals else None
+
+
+@dataclass(frozen=True)
+class FaceBounds:
+    """Face region boundaries in head coordinates (mm about nasion): left, anterior, superior."""
+
+    top: float  # superior limit (supraglabella height)
+    bottom: float  # inferior limit (10 mm below menton)
+    back: float  # anterior limit of the ears (5 mm in front of the supraglenoid points)
+    brow: float  # supraorbital height
+    orbit_floor: float  # suborbital height
+    nose_bottom: float  # mid-philtrum height
+    lip_bottom: float  # chin-lip fold height
+    nose_half_width: float
+    mouth_half_width: float
+    chin_half_width: float
+    occlusal: float  # occlusal line height
+
+    @classmethod
+    def from_landmarks(cls, lm: LandmarkSet, frame: HeadFrame) -> FaceBounds:
+        def need(names: list[str], axis: int, what: str) -> float:
+            v = _mean(lm, frame, names, axis)
+            if v is None:
+                raise ValueError(f"the face region needs {what} ({' or '.join(names)})")
+            return v
+
+        half = lambda a, b: abs(frame.coords(lm[a][None])[0, 0] - frame.coords(lm[b][None])[0, 0]) / 2  # noqa: E731
+        en = half("en_L", "en_R") if "en_L" in lm and "en_R" in lm else 10.0
+        go = half("go_L", "go_R") if "go_L" in lm and "go_R" in lm else 45.0
+        return cls(
+            top=need(["tr"], 2, "supraglabella"),
+            bottom=need(["me"], 2, "menton") - 10.0,
+            back=need(["sg_L", "sg_R"], 1, "the supraglenoid points") + 5.0,
+            brow=need(["sci_L", "sci_R", "g"], 2, "the supraorbital points"),
+            orbit_floor=need(["or_L", "or_R"], 2, "the suborbital points"),
+            nose_bottom=need(["a"], 2, "mid-philtrum"),
+            lip_bottom=need(["b", "id"], 2, "the chin-lip fold"),
+            nose_half_width=en + 8.0,
+            mouth_half_width=0.5 * go,
+            chin_half_width=0.4 * go,
+            occlusal=need(["ol_L", "ol_R", "id"], 2, "the occlusal line"),
+        )
+
+    def regions(self, coords: np.ndarray) -> np.ndarray:
+        """Region index (into REGIONS) per (N, 3) head coordinate; -1 outside the face."""
+        x, y, z = np.abs(coords[:, 0]), coords[:, 1], coords[:, 2]
+        out = np.full(len(coords), -1, np.int8)
+        inside = (z <= self.top) & (z >= self.bottom) & (y >= self.back)
+        r = {name: i for i, name in enumerate(REGIONS)}
+        forehead = inside & (z > self.brow)
+        orbits = inside & (z <= self.brow) & (z > self.orbit_floor) & (x > self.nose_half_width * 0.6)
+        nose = inside & (z <= self.brow) & (z > self.nose_bottom) & (x <= self.nose_half_width) & ~orbits
+        mouth = inside & (z <= self.nose_bottom) & (z > self.lip_bottom) & (x <= self.mouth_half_width)
+        chin = inside & (z <= self.lip_bottom) & (x <= self.chin_half_width)
+        jaw = inside & (z <= self.occlusal) & ~mouth & ~chin
+        cheeks = inside & ~(forehead | orbits | nose | mouth | chin | jaw)
+        for name, mask in (("forehead", forehead), ("orbits", orbits), ("nose", nose), ("mouth", mouth),
+                           ("chin", chin), ("jaw", jaw), ("cheeks", cheeks)):  # fmt: skip
+            out[mask & (out < 0)] = r[name]
+        return out
+
+
+def cavity_mask(mesh: Mesh, *, reach_mm: float = 25.0) -> np.ndarray:
+    """Vertices inside the nostrils, the mouth or other folds: a ray along the outward normal meets the surface
+    again within `reach_mm` (an open face surface looks out at nothing)."""
+    caster = RayCaster(mesh)
+    n = mesh.vertex_normals()
+    hits = caster.first_hit(mesh.vertices + 0.3 * n, n)
+    return hits.hit & (hits.distance < reach_mm)
+
+
+def summary(signed: np.ndarray, weights: np.ndarray | None = None) -> dict[str, float]:
+    """The literature's figures for signed distances (mm); area-weighted when `weights` (mm²) are given."""
+    if signed.size == 0:
+        return {"n": 0}
+    w = np.ones_like(signed) if weights is None else weights
+    a = np.abs(signed)
+    order = np.argsort(a)
+    cw = np.cumsum(w[order]) / w.sum()
+
+    def pct(q: float) -> float:
+        return float(a[order][min(np.searchsorted(cw, q / 100.0), len(a) - 1)])
+
+    return {
+        "n": int(signed.size),
+        "area_mm2": round(float(w.sum()), 1) if weights is not None else None,
+        "mean_abs_mm": round(float(np.average(a, weights=w)), 3),
+        "mean_signed_mm": round(float(np.average(signed, weights=w)), 3),
+        "rms_mm": round(float(np.sqrt(np.average(signed**2, weights=w))), 3),
+        "median_abs_mm": round(pct(50), 3),
+        "p90_abs_mm": round(pct(90), 3),
+        "p95_abs_mm": round(pct(95), 3),
+        "hausdorff_mm": round(float(a.max()), 3),
+        "within_2_5mm_pct": round(float(100 * w[a <= 2.5].sum() / w.sum()), 2),
+        "within_5mm_pct": round(float(100 * w[a <= 5.0].sum() / w.sum()), 2),
+    }
+
+
+@dataclass
+class Evaluation:
+    recon_signed: np.ndarray  # (V,) reconstruction -> truth, NaN outside the face
+    recon_region: np.ndarray  # (V,) index into REGIONS, -1 outside the face
+    truth_signed: np.ndarray  # (T,) truth -> reconstruction (same sign convention), NaN outside the face
+    truth_region: np.ndarray
+    metrics: dict[str, Any]
+
+
+def evaluate(recon: Mesh, truth: Mesh, skull_landmarks: LandmarkSet) -> Evaluation:
+    """Exact signed distances in both directions over the face region derived from `skull_landmarks`."""
+    frame = head_frame(skull_landmarks)
+    bounds = FaceBounds.from_landmarks(skull_landmarks, frame)
+    r_region = bounds.regions(frame.coords(recon.vertices))
+    t_region = bounds.regions(frame.coords(truth.vertices))
+    t_region[cavity_mask(truth) & (t_region >= 0)] = -1
+    r_region[cavity_mask(recon) & (r_region >= 0)] = -1
+    r_mask, t_mask = r_region >= 0, t_region >= 0
+    recon_signed = np.full(len(recon.vertices), np.nan)
+    truth_signed = np.full(len(truth.vertices), np.nan)
+    recon_signed[r_mask] = ClosestPoint(truth).signed(recon.vertices[r_mask])[0]
+    # A true-skin point outside the reconstruction means the reconstruction is too thin there: flip the sign.
+    truth_signed[t_mask] = -ClosestPoint(recon).signed(truth.vertices[t_mask])[0]
+    ra, ta = recon.vertex_areas(), truth.vertex_areas()
+    both = np.concatenate([recon_signed[r_mask], truth_signed[t_mask]])
+    both_w = np.concatenate([ra[r_mask], ta[t_mask]])
+    metrics: dict[str, Any] = {
+        **summary(recon_signed[r_mask], ra[r_mask]),
+        "direction": "reconstruction -> true skin: every face vertex of the reconstruction to its exact closest point "
+        "on the true skin; the figures are area-weighted",
+        "sign": SIGN_NOTE,
+        "truth_to_reconstruction": summary(truth_signed[t_mask], ta[t_mask]),
+        "symmetric": summary(both, both_w),
+        "regions": {name: summary(recon_signed[r_region == i], ra[r_region == i]) for i, name in enumerate(REGIONS)},
+        "face_region": {"definition": "from the skull landmarks in the head frame: supraglabella height down to 10 mm "
+                        "below menton, in front of the ears (5 mm ahead of the supraglenoid points); nostrils, mouth "
+                        "and folds excluded (a ray along the normal meets the skin again within 25 mm)",
+                        "bounds_mm": bounds.__dict__},  # fmt: skip
+    }
+    return Evaluation(recon_signed, r_region, truth_signed, t_region, metrics)
+
+
+def true_depths(skull_landmarks: LandmarkSet, normals: dict[str, list[float]], table_depths: dict[str, float],
+                truth: Mesh) -> list[dict[str, Any]]:  # fmt: skip
+    """Per landmark: the tissue depth measured on the CT along the same vector (skull point along its depth
+    direction to the first true-skin hit) beside the table's value."""
+    names = [n for n in skull_landmarks.names if n in normals and n in skull_landmarks]
+    if not names:
+        return []
+    s = np.array([skull_landmarks[n] for n in names])
+    d = np.array([normals[n] for n in names], float)
+    hits = RayCaster(truth).first_hit(s, d)
+    rows = []
+    for k, n in enumerate(names):
+        measured = float(hits.distance[k]) if hits.hit[k] and hits.distance[k] < 80 else None
+        table = table_depths.get(n)
+        diff = None if measured is None or table is None else round(table - measured, 2)
+        rows.append({"id": n, "table_mm": table, "measured_mm": None if measured is None else round(measured, 2),
+                     "table_minus_measured_mm": diff})  # fmt: skip
+    return rows
