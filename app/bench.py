@@ -22,7 +22,24 @@ TARGETS = {
     "extra_landmark_insertion_s_max": 0.1,
     "refit_build_s_max": 1.0,
     "refit_one_landmark_s_max": 0.05,
+    "distance_vs_vtk_min": 3.0,
 }
+
+
+def _vtk_implicit_distance(mesh, points):
+    """Signed distances from vtkImplicitPolyDataDistance (the reference the evaluation is compared with)."""
+    import numpy as np
+    from vtkmodules.util import numpy_support
+    from vtkmodules.vtkFiltersCore import vtkImplicitPolyDataDistance
+
+    from facerecon.volume import _vtk
+
+    f = vtkImplicitPolyDataDistance()
+    f.SetInput(_vtk.arrays_to_polydata(mesh.vertices, mesh.faces))
+    inp = numpy_support.numpy_to_vtk(np.ascontiguousarray(points, dtype=np.float64), deep=True)
+    out = numpy_support.numpy_to_vtk(np.zeros(len(points)), deep=True)
+    f.FunctionValue(inp, out)
+    return numpy_support.vtk_to_numpy(out).copy()
 
 
 def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float], dict]:
@@ -52,9 +69,13 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     template, table = load_template(), load_table("rhine1984")
     seconds["skull_context_build"], ctx = _median_time(lambda: SkullContext(surfaces.skull), 1)
     options = ReconstructOptions(sex="F", build="normal")
-    seconds["reconstruct_fit"], result = _median_time(
-        lambda: reconstruct(ctx, landmarks, template, table, options, guides), repeat
-    )
+    fits = []
+
+    def fit():
+        fits.append(reconstruct(ctx, landmarks, template, table, options, guides))
+        return fits[-1]
+
+    seconds["reconstruct_fit"], result = _median_time(fit, max(3, repeat))
     slender = ReconstructOptions(sex="F", build="slender")
     seconds["refit_build"], _ = _median_time(lambda: reconstruct(ctx, landmarks, template, table, slender, guides),
                                              repeat)  # fmt: skip
@@ -93,14 +114,31 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     )
     n_e = skin_d
     pts = skin_o + 20.0 * n_e
-    seconds["extra_landmark_insertion"] = result.timings["extra_landmarks"]
+    seconds["extra_landmark_insertion"] = statistics.median(f.timings["extra_landmarks"] for f in fits)
     seconds["skin_partner_rays"], _ = _median_time(
         lambda: skin_partners(warped, result.aligned_template, pts, n_e, pts), max(5, repeat)
     )
     truth = versus_true_skin(result.mesh, template.region, template.region_names, ClosestPoint(surfaces.skin))
+
+    # The evaluation's distance work, both directions (reconstruction -> true skin, true skin -> reconstruction):
+    # exact distances (libigl AABB trees, builds included) against VTK's implicit distance on the same points.
+    recon, skin = result.mesh, surfaces.skin
+
+    def ours_both():
+        return ClosestPoint(skin).signed(recon.vertices)[0], ClosestPoint(recon).signed(skin.vertices)[0]
+
+    def vtk_both():
+        return _vtk_implicit_distance(skin, recon.vertices), _vtk_implicit_distance(recon, skin.vertices)
+
+    seconds["distance_exact"], ours = _median_time(ours_both, repeat)
+    seconds["distance_vtk_implicit"], theirs = _median_time(vtk_both, 1)
+    ratios["distance_vs_vtk"] = seconds["distance_vtk_implicit"] / seconds["distance_exact"]
+    agreement = max(float(np.percentile(np.abs(np.abs(a) - np.abs(b)), 99)) for a, b in zip(ours, theirs, strict=True))
+    points = np.vstack([recon.vertices, skin.vertices])
     info = {"rays": {"skull": int(len(skull_o)), "skin": int(len(skin_o)),
                      "skull_triangles": surfaces.skull.n_triangles, "skin_triangles": warped.n_triangles},
             "versus_true_skin": truth, "extra_landmarks": result.extra["count"],
+            "distance_points": int(len(points)), "distance_abs_agreement_p99_mm": round(agreement, 4),
             "skin_skull": [{k: st[k] for k in ("stage", "area_inside_bone_mm2", "max_depth_inside_bone_mm")}
                            for st in result.stages]}  # fmt: skip
     return seconds, ratios, info
@@ -214,6 +252,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
          seconds["extra_landmark_insertion"] <= TARGETS["extra_landmark_insertion_s_max"]),
         ("refit_build <= 1 s", seconds["refit_build"] <= TARGETS["refit_build_s_max"]),
         ("refit_one_landmark <= 0.05 s", seconds["refit_one_landmark"] <= TARGETS["refit_one_landmark_s_max"]),
+        ("distance_vs_vtk >= 3", ratios["distance_vs_vtk"] >= TARGETS["distance_vs_vtk_min"]),
     ]  # fmt: skip
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
     v = rec_info["versus_true_skin"]
