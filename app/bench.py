@@ -67,7 +67,9 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     landmarks = read_markups(sample / "skull_landmarks.mrk.json")
     guides = load_guides(sample / "guides.json")
     template, table = load_template(), load_table("rhine1984")
-    seconds["skull_context_build"], ctx = _median_time(lambda: SkullContext(surfaces.skull), 1)
+    seconds["skull_context_build"], ctx = _median_time(
+        lambda: SkullContext(surfaces.skull, volume=volume, bone_level=surfaces.thresholds.bone), 1
+    )
     options = ReconstructOptions(sex="F", build="normal")
     fits = []
 
