@@ -176,7 +176,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if r.get("n"):
             print(f"  {name:<9} {r['within_2_5mm_pct']:5.1f} % within 2.5 mm, "
                   f"mean signed {r['mean_signed_mm']:+6.2f} mm")  # fmt: skip
-    print(f"wrote {args.folder}/metrics.json, error_map.ply, distances.csv")
+    print(f"wrote {args.folder}/metrics.json, error_map.ply, distances.csv, report.html")
     return 0
 
 

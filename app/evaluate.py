@@ -33,7 +33,8 @@ def error_colours(signed: np.ndarray, limit: float = COLOUR_LIMIT_MM) -> np.ndar
 
 
 def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress | None = None) -> dict[str, Any]:
-    """Write ``metrics.json``, ``error_map.ply`` and ``distances.csv`` into the reconstruction `folder`."""
+    """Write ``metrics.json``, ``error_map.ply``, ``distances.csv`` and ``report.html`` into the reconstruction
+    `folder`."""
     t0 = time.perf_counter()
     record_path = folder / "reconstruction.json"
     if not record_path.is_file():
@@ -86,6 +87,12 @@ def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress 
         "environment": environment(),
     }
     write_json(folder / "metrics.json", metrics)
+    if progress:
+        progress(0.9, "report")
+    from facerecon.report import write_report  # renders through VTK: imported only when needed
+
+    write_report(folder, evaluation=result, recon=recon, truth_skin=surfaces.skin, skull=surfaces.skull,
+                 metrics=metrics, record=record, landmarks=landmarks)  # fmt: skip
     if progress:
         progress(1.0, "done")
     return metrics

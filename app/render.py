@@ -81,8 +81,8 @@ def render_skull_in_skin(
     return path
 
 
-def _write_png(image: np.ndarray, path: Path, text: dict[str, str] | None = None) -> None:
-    """PNG through VTK, atomically; `text` goes into tEXt chunks (provenance, readable with any PNG tool)."""
+def png_bytes(image: np.ndarray, text: dict[str, str] | None = None) -> bytes:
+    """Encode an (H, W, 3|4) uint8 screenshot as PNG; `text` goes into tEXt chunks (provenance)."""
     from vtkmodules.util import numpy_support
     from vtkmodules.vtkCommonDataModel import vtkImageData
     from vtkmodules.vtkIOImage import vtkPNGWriter
@@ -98,8 +98,12 @@ def _write_png(image: np.ndarray, path: Path, text: dict[str, str] | None = None
     for key, value in (text or {}).items():
         writer.AddText(key, value)
     writer.Write()
-    png = numpy_support.vtk_to_numpy(writer.GetResult()).tobytes()
-    atomic_write_bytes(path, [png])
+    return numpy_support.vtk_to_numpy(writer.GetResult()).tobytes()
+
+
+def _write_png(image: np.ndarray, path: Path, text: dict[str, str] | None = None) -> None:
+    """PNG written atomically (temporary file, then rename)."""
+    atomic_write_bytes(path, [png_bytes(image, text)])
 
 
 def render_reconstruction(
