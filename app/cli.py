@@ -156,13 +156,13 @@ def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
     return 0
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> int:
+def _cmd_evaluate(args: argparse.Namespace, prepared=None) -> int:
     from facerecon.evaluate import run_evaluate
     from facerecon.progress import TerminalProgress
 
     progress = TerminalProgress("evaluate")
     try:
-        m = run_evaluate(args.folder, truth=args.truth, progress=progress)
+        m = run_evaluate(args.folder, truth=args.truth, progress=progress, prepared=prepared)
     finally:
         progress.done()
     print(f"face, reconstruction -> true skin ({m['sign']}):")
@@ -185,17 +185,22 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     sample = resource_path("samples", "vhf", "vhf_head_1mm.mha")
     print(f"sample: {sample} (Visible Human Female head CT, public domain; see CREDIT.md beside it)")
-    print("step 1/2: extract skin and skull")
+    print("step 1/3: extract skin and skull")
     keep: dict = {}
     rc = _cmd_extract(build_parser().parse_args(["extract", str(sample), "--out", str(args.out / "extract")]), keep)
     if rc:
         return rc
-    print("step 2/2: reconstruct the face from the sample's skull landmarks, Rhine & Moore F normal")
-    return _cmd_reconstruct(build_parser().parse_args([
+    print("step 2/3: reconstruct the face from the sample's skull landmarks, Rhine & Moore F normal")
+    rc = _cmd_reconstruct(build_parser().parse_args([
         "reconstruct", str(sample), "--out", str(args.out / "reconstruct"), "--sex", "F",
         "--landmarks", str(resource_path("samples", "vhf", "skull_landmarks.mrk.json")),
         "--guides", str(resource_path("samples", "vhf", "guides.json")),
     ]), prepared=keep["prepared"])  # fmt: skip
+    if rc:
+        return rc
+    print("step 3/3: compare with the true skin of the same CT")
+    return _cmd_evaluate(build_parser().parse_args(["evaluate", str(args.out / "reconstruct")]),
+                         prepared=keep["prepared"])  # fmt: skip
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

@@ -32,9 +32,11 @@ def error_colours(signed: np.ndarray, limit: float = COLOUR_LIMIT_MM) -> np.ndar
     return np.rint(out).astype(np.uint8)
 
 
-def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress | None = None) -> dict[str, Any]:
+def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress | None = None,
+                 prepared=None) -> dict[str, Any]:  # fmt: skip
     """Write ``metrics.json``, ``error_map.ply``, ``distances.csv`` and ``report.html`` into the reconstruction
-    `folder`."""
+    `folder`. `prepared` may pass ``(volume, surfaces)`` of the truth CT already extracted at the levels the
+    reconstruction used (the demo does), so it is not segmented again."""
     t0 = time.perf_counter()
     record_path = folder / "reconstruction.json"
     if not record_path.is_file():
@@ -48,9 +50,12 @@ def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress 
     truth_path = truth or Path(record["input"]["path"])
     if progress:
         progress(0.05, f"true skin from {truth_path.name}")
-    volume = load_volume(truth_path)
-    thresholds = record.get("parameters", {}).get("thresholds", {})
-    surfaces = extract_surfaces(volume, skin_hu=thresholds.get("skin_hu"), bone_hu=thresholds.get("bone_hu"))
+    if prepared is None:
+        volume = load_volume(truth_path)
+        thresholds = record.get("parameters", {}).get("thresholds", {})
+        surfaces = extract_surfaces(volume, skin_hu=thresholds.get("skin_hu"), bone_hu=thresholds.get("bone_hu"))
+    else:
+        volume, surfaces = prepared
     if progress:
         progress(0.6, "exact distances")
     result = evaluate(recon, surfaces.skin, landmarks)

@@ -189,6 +189,7 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     recon = json.loads((tmp_path / "demo" / "reconstruct" / "reconstruction.json").read_text())
     assert recon["landmarks_file"]["path"].endswith("skull_landmarks.mrk.json")
     assert "versus the true skin" in proc.stdout and "% within 2.5 mm" in proc.stdout
+    assert (tmp_path / "demo" / "reconstruct" / "report.html").is_file()
 
 
 def test_preview_records_its_provenance(tmp_path, phantom_mha):
