@@ -82,6 +82,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("folder", type=Path, help="a reconstruction folder (written by facerecon reconstruct)")
     ev.add_argument("--truth", type=Path, help="the CT holding the true face (default: the one reconstructed)")
 
+    va = sub.add_parser("validate", help="reconstruct and evaluate many CTs: one row per case and a summary")
+    va.add_argument("inputs", type=Path, nargs="+", metavar="INPUT", help="CTs (DICOM folders or volume files)")
+    va.add_argument("--out", type=Path, required=True, help="output folder: cases.csv, summary.json, one per case")
+    va.add_argument("--landmarks-dir", type=Path, help="folder with <case>.mrk.json (and <case>.guides.json)")
+    va.add_argument("--sex", choices=("F", "M"), default="F")
+    va.add_argument("--build", choices=("slender", "normal", "obese"), default="normal")
+    va.add_argument("--workers", type=_positive_int, help="worker processes (default: one per core)")
+    va.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing dask.distributed scheduler")
+
     de = sub.add_parser("demo", help="the main job on the bundled sample CT (Visible Human Female head)")
     de.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
 
@@ -180,6 +189,28 @@ def _cmd_evaluate(args: argparse.Namespace, prepared=None) -> int:
     return 0
 
 
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from facerecon.progress import TerminalProgress
+    from facerecon.validate import run_validate
+
+    progress = TerminalProgress("validate")
+    try:
+        summary = run_validate(args.inputs, args.out, landmarks_dir=args.landmarks_dir, sex=args.sex,
+                               build=args.build, workers=args.workers, scheduler=args.scheduler,
+                               progress=progress)  # fmt: skip
+    finally:
+        progress.done()
+    print(f"{summary['ok']} of {summary['cases']} cases ok ({summary['parallel']}, {summary['seconds']:.0f} s)")
+    if "within_2_5mm_pct" in summary:
+        w = summary["within_2_5mm_pct"]
+        print(f"within 2.5 mm: mean {w['mean']:.1f} %, median {w['median']:.1f} % (min {w['min']:.1f}, "
+              f"max {w['max']:.1f})")  # fmt: skip
+    for f in summary["failed"]:
+        print(f"failed: {f['case']}: {f['error']}")
+    print(f"wrote {args.out}/cases.csv, summary.json")
+    return 0 if summary["ok"] else 1
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from facerecon.resources import resource_path
 
@@ -222,7 +253,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from facerecon.fitting.warp import WarpError
 
     handlers = {"extract": _cmd_extract, "reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate,
-                "demo": _cmd_demo, "bench": _cmd_bench}  # fmt: skip
+                "validate": _cmd_validate, "demo": _cmd_demo, "bench": _cmd_bench}  # fmt: skip
     user_errors = (VolumeError, SurfaceError, CliError, LandmarkError, TableError, WarpError, ReconstructionError,
                    GuideError)  # fmt: skip
     try:

@@ -1,0 +1,151 @@
+"""`facerecon validate`: the whole pipeline over many CTs, one row per case and a summary, in parallel.
+
+Cases run in worker processes (``--workers``) or on an existing dask.distributed cluster (``--scheduler``). A
+case that fails becomes a row with its error; it never stops the others.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import statistics
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from facerecon.cli import CliError
+from facerecon.provenance import environment, write_json
+from facerecon.volume.mesh import atomic_write_bytes
+
+COLUMNS = ("case", "status", "within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm",
+           "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "landmarks", "seconds",
+           "input", "error")  # fmt: skip
+SUMMARY_KEYS = ("within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm", "hausdorff_mm")
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    input: Path
+    landmarks: Path | None
+    guides: Path | None
+
+
+def case_name(path: Path) -> str:
+    name = path.name
+    for suffix in (".nii.gz", ".mha", ".mhd", ".nrrd", ".nhdr", ".nii", ".dcm"):
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+def discover_cases(inputs: list[Path], landmarks_dir: Path | None) -> list[Case]:
+    """One case per input; landmarks ``<case>.mrk.json`` and guides ``<case>.guides.json`` from `landmarks_dir`."""
+    cases, seen = [], set()
+    for path in inputs:
+        name = case_name(path)
+        if name in seen:
+            raise CliError(f"{path}: two inputs share the case name {name!r}; rename one")
+        seen.add(name)
+        lm = landmarks_dir / f"{name}.mrk.json" if landmarks_dir else None
+        gd = landmarks_dir / f"{name}.guides.json" if landmarks_dir else None
+        cases.append(Case(name, path, lm if lm and lm.is_file() else None, gd if gd and gd.is_file() else None))
+    return cases
+
+
+def run_case(case: Case, out_dir: str, sex: str, build: str) -> dict[str, Any]:
+    """Reconstruct and evaluate one case into ``out_dir/<case>``; a row for the table (errors included)."""
+    from facerecon.evaluate import run_evaluate
+    from facerecon.reconstruct import ReconstructJob, run_reconstruct
+
+    t0 = time.perf_counter()
+    row: dict[str, Any] = {"case": case.name, "input": str(case.input), "landmarks": "file" if case.landmarks else ""}
+    folder = Path(out_dir) / case.name
+    try:
+        job = ReconstructJob(input=case.input, out=folder, landmarks=case.landmarks, guides=case.guides, sex=sex,
+                             build=build, preview=False)  # fmt: skip
+        run_reconstruct(job)
+        m = run_evaluate(folder)
+        row.update({k: m[k] for k in SUMMARY_KEYS + ("median_abs_mm", "p95_abs_mm")})
+        row["truth_within_2_5mm_pct"] = m["truth_to_reconstruction"]["within_2_5mm_pct"]
+        row["status"] = "ok"
+    except (ValueError, RuntimeError, OSError) as exc:  # user-facing errors: one line
+        row.update(status="error", error=str(exc).splitlines()[0])
+    except Exception as exc:  # a bug: keep the case's traceback for the report, go on with the others
+        row.update(status="error", error=f"{type(exc).__name__}: {exc} | {traceback.format_exc(limit=3)!r}")
+    row["seconds"] = round(time.perf_counter() - t0, 2)
+    return row
+
+
+def _table(rows: list[dict[str, Any]]) -> bytes:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for row in sorted(rows, key=lambda r: r["case"]):
+        w.writerow(row)
+    return buf.getvalue().encode("utf-8")
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in rows if r.get("status") == "ok"]
+    out: dict[str, Any] = {"cases": len(rows), "ok": len(ok), "failed": [
+        {"case": r["case"], "error": r.get("error", "")} for r in rows if r.get("status") != "ok"]}  # fmt: skip
+    for key in SUMMARY_KEYS:
+        values = [float(r[key]) for r in ok]
+        if values:
+            out[key] = {"mean": round(statistics.fmean(values), 3), "median": round(statistics.median(values), 3),
+                        "min": round(min(values), 3), "max": round(max(values), 3)}  # fmt: skip
+    return out
+
+
+def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = None, sex: str = "F",
+                 build: str = "normal", workers: int | None = None, scheduler: str | None = None,
+                 progress=None) -> dict[str, Any]:  # fmt: skip
+    """Run every case; write ``cases.csv`` and ``summary.json`` into `out`; return the summary."""
+    if not inputs:
+        raise CliError("validate needs at least one INPUT")
+    missing = [p for p in inputs if not p.exists()]
+    if missing:
+        raise CliError(f"{missing[0]}: no such file or folder")
+    cases = discover_cases(inputs, landmarks_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+
+    def done(row: dict[str, Any]) -> None:
+        rows.append(row)
+        if progress:
+            progress(len(rows) / len(cases), f"{row['case']}: {row['status']} ({len(rows)}/{len(cases)})")
+
+    if scheduler:
+        try:
+            from distributed import Client
+            from distributed import as_completed as dask_completed
+        except ImportError:
+            raise CliError("--scheduler needs dask.distributed: pip install 'facerecon[cluster]'") from None
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise CliError(f"{scheduler}: cannot reach the dask scheduler ({exc})") from None
+        with client:
+            futures = [client.submit(run_case, c, str(out), sex, build, pure=False) for c in cases]
+            for fut in dask_completed(futures):
+                done(fut.result())
+        how = f"dask scheduler {scheduler}"
+    else:
+        n = workers or max(1, min(len(cases), os.cpu_count() or 1))
+        with ProcessPoolExecutor(max_workers=n) as pool:
+            futures = [pool.submit(run_case, c, str(out), sex, build) for c in cases]
+            for fut in as_completed(futures):
+                done(fut.result())
+        how = f"{n} worker process(es)"
+    summary = {**summarise(rows), "parallel": how, "seconds": round(time.perf_counter() - t0, 2),
+               "parameters": {"sex": sex, "build": build, "landmarks_dir": str(landmarks_dir or "")},
+               "environment": environment()}  # fmt: skip
+    atomic_write_bytes(out / "cases.csv", [_table(rows)])
+    write_json(out / "summary.json", summary)
+    return summary

@@ -1,0 +1,64 @@
+"""`facerecon validate`: many cases in parallel (processes, or a dask cluster), one row each, failures kept."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import pytest
+
+from facerecon.cli import main
+from facerecon.resources import resource_path
+from facerecon.validate import run_validate
+
+SAMPLE = resource_path("samples", "vhf")
+
+
+@pytest.fixture(scope="module")
+def cases(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cases")
+    lm = root / "landmarks"
+    lm.mkdir()
+    for name in ("caseA", "caseB"):
+        shutil.copy(SAMPLE / "vhf_head_1mm.mha", root / f"{name}.mha")
+    shutil.copy(SAMPLE / "skull_landmarks.mrk.json", lm / "caseA.mrk.json")
+    shutil.copy(SAMPLE / "guides.json", lm / "caseA.guides.json")
+    # caseB has no landmark file: with automatic landmarks not yet available it must fail alone, clearly.
+    return root, lm
+
+
+def test_processes_one_row_per_case_and_failures_kept(cases, tmp_path, capsys):
+    root, lm = cases
+    out = tmp_path / "val"
+    rc = main(["validate", str(root / "caseA.mha"), str(root / "caseB.mha"), "--out", str(out),
+               "--landmarks-dir", str(lm), "--workers", "2"])  # fmt: skip
+    assert rc == 0
+    with (out / "cases.csv").open() as fh:
+        rows = {r["case"]: r for r in csv.DictReader(fh)}
+    assert set(rows) == {"caseA", "caseB"}
+    assert rows["caseA"]["status"] == "ok" and 0 < float(rows["caseA"]["within_2_5mm_pct"]) < 100
+    assert rows["caseB"]["status"] == "error" and "--landmarks" in rows["caseB"]["error"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cases"] == 2 and summary["ok"] == 1 and "2 worker" in summary["parallel"]
+    assert summary["within_2_5mm_pct"]["mean"] == pytest.approx(float(rows["caseA"]["within_2_5mm_pct"]), abs=1e-3)
+    assert (out / "caseA" / "report.html").is_file()
+    assert "1 of 2 cases ok" in capsys.readouterr().out
+
+
+def test_runs_on_a_dask_cluster(cases, tmp_path):
+    from distributed import LocalCluster
+
+    root, lm = cases
+    # One in-process worker with one thread: the pipeline's VTK and Embree calls run as in a real worker.
+    # The cluster listens on loopback TCP, as an existing scheduler would, so the address path is the real one.
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+                      protocol="tcp", host="127.0.0.1") as cluster:  # fmt: skip
+        summary = run_validate([root / "caseA.mha"], tmp_path / "dask", landmarks_dir=lm,
+                               scheduler=cluster.scheduler_address)  # fmt: skip
+    assert summary["ok"] == 1 and summary["parallel"].startswith("dask scheduler tcp://127.0.0.1:")
+
+
+def test_bad_inputs(tmp_path, capsys):
+    assert main(["validate", str(tmp_path / "none.mha"), "--out", str(tmp_path / "o")]) == 2
+    assert "no such file" in capsys.readouterr().err
