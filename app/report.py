@@ -294,6 +294,19 @@ def limits_text(metrics: dict) -> str:
             side = "mostly outside the true skin (too thick)"
         parts.append(f"Overall the reconstruction is {side}: mean signed distance {ms:+.2f} mm against a mean |d| of "
                      f"{metrics.get('mean_abs_mm', float('nan')):.2f} mm.")
+    measured = [r for r in metrics.get("landmarks", []) if r.get("table_minus_measured_mm") is not None]
+    if measured:
+        thin = sum(r["table_minus_measured_mm"] < 0 for r in measured)
+        if thin > 0.75 * len(measured):
+            parts.append(f"Next step: the table is thinner than this person at {thin} of {len(measured)} landmarks, "
+                         "so a thicker build (--build obese) or a table matched to body mass (e.g. De Greef et al. "
+                         "2006, by BMI) is the first thing to try, before any change to the template.")
+        elif thin < 0.25 * len(measured):
+            parts.append(f"Next step: the table is thicker than this person at {len(measured) - thin} of "
+                         f"{len(measured)} landmarks; try a slimmer build or a table matched to body mass.")
+        else:
+            parts.append("Next step: the depths scatter both ways around the table's, so the template's shape and "
+                         "the landmark placement (see the regions above) limit this result more than the build.")
     return " ".join(parts)
 
 
