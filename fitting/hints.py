@@ -31,13 +31,13 @@ doi:10.1007/s12024-009-9124-6
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._io import read_json_object
 from .frame import HeadFrame
 
 RULES = {"nose_width": ("paper", "off"), "nose_tip": ("krogman", "rynn2010", "off"),
@@ -76,12 +76,7 @@ class HintOptions:
 def load_guides(path: str | Path) -> Guides:
     """Read a ``guides.json`` (``{"frame": "LPS", "units": "mm", "points": {name: [x, y, z]}}``)."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise GuideError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise GuideError(f"{path}: not a readable guides JSON file ({exc})") from None
+    doc = read_json_object(path, GuideError, "guides JSON file")
     if doc.get("frame", "LPS") != "LPS" or doc.get("units", "mm") != "mm":
         raise GuideError(f"{path}: guides must be in LPS mm, got frame {doc.get('frame')!r} units {doc.get('units')!r}")
     pts = {}

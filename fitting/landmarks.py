@@ -19,6 +19,8 @@ import numpy as np
 from facerecon.resources import resource_path
 from facerecon.volume.mesh import atomic_write_bytes
 
+from ._io import read_json_object
+
 MARKUPS_SCHEMA = (
     "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/"
     "markups-schema-v1.0.3.json#"
@@ -205,13 +207,8 @@ def read_markups(path: str | Path) -> LandmarkSet:
         One line naming the file and the problem.
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LandmarkError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise LandmarkError(f"{path}: not a readable markups JSON file ({exc})") from None
-    markups = doc.get("markups") if isinstance(doc, dict) else None
+    doc = read_json_object(path, LandmarkError, "markups JSON file")
+    markups = doc.get("markups")
     if not isinstance(markups, list) or not markups:
         raise LandmarkError(f"{path}: no 'markups' list (is this a 3D Slicer .mrk.json file?)")
     fid = next((m for m in markups if isinstance(m, dict) and m.get("type") in ("Fiducial", None)), None)

@@ -97,3 +97,10 @@ def test_head_frame_from_landmarks():
     assert frame.superior[2] > 0.9
     # (left, anterior, superior) is a left-handed triple, as L, A, S are: left x anterior = -superior.
     assert np.dot(np.cross(frame.left, frame.anterior), frame.superior) == pytest.approx(-1.0)
+
+
+def test_guides_file_that_is_not_an_object(tmp_path):
+    bad = tmp_path / "g.json"
+    bad.write_text("[1, 2, 3]")
+    with pytest.raises(GuideError, match="holds a JSON list, not an object"):
+        load_guides(bad)
