@@ -119,8 +119,9 @@ def _cmd_extract(args: argparse.Namespace, keep: dict | None = None) -> int:
     finally:
         progress.done()
     th = record["thresholds"]
-    print(f"skin  {record['skin']['triangles']:>8,} triangles at {th['skin_hu']:.0f} HU ({th['skin_method']})")
-    print(f"skull {record['skull']['triangles']:>8,} triangles at {th['bone_hu']:.0f} HU ({th['bone_method']})")
+    unit = "HU" if record["volume"]["values"] == "HU" else "(scanner units)"
+    print(f"skin  {record['skin']['triangles']:>8,} triangles at {th['skin_hu']:.0f} {unit} ({th['skin_method']})")
+    print(f"skull {record['skull']['triangles']:>8,} triangles at {th['bone_hu']:.0f} {unit} ({th['bone_method']})")
     for warning in record["volume"]["meta"].get("warnings", []):
         print(f"warning: {warning}")
     print(f"wrote {args.out}/skin.ply, skull.ply, extract.json" + ("" if args.no_preview else ", preview.png"))
