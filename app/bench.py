@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from facerecon.cli import CliError
+from facerecon.cli import DEMO_EXCLUDE, CliError
 from facerecon.provenance import environment, write_json
 
 TARGETS = {
@@ -120,7 +120,11 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     seconds["skin_partner_rays"], _ = _median_time(
         lambda: skin_partners(warped, result.aligned_template, pts, n_e, pts), max(5, repeat)
     )
-    truth = versus_true_skin(result.mesh, template.region, template.region_names, ClosestPoint(surfaces.skin))
+    truth_cp = ClosestPoint(surfaces.skin)
+    truth = versus_true_skin(result.mesh, template.region, template.region_names, truth_cp)
+    demo_opts = ReconstructOptions(sex="F", build="normal", exclude=tuple(DEMO_EXCLUDE.split(",")))
+    demo_fit = reconstruct(ctx, landmarks, template, table, demo_opts, guides)
+    truth_demo = versus_true_skin(demo_fit.mesh, template.region, template.region_names, truth_cp)
 
     # The evaluation's distance work, both directions (reconstruction -> true skin, true skin -> reconstruction):
     # exact distances (libigl AABB trees, builds included) against VTK's implicit distance on the same points.
@@ -139,7 +143,8 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     points = np.vstack([recon.vertices, skin.vertices])
     info = {"rays": {"skull": int(len(skull_o)), "skin": int(len(skin_o)),
                      "skull_triangles": surfaces.skull.n_triangles, "skin_triangles": warped.n_triangles},
-            "versus_true_skin": truth, "extra_landmarks": result.extra["count"],
+            "versus_true_skin": truth, "versus_true_skin_demo": {**truth_demo, "exclude": DEMO_EXCLUDE},
+            "extra_landmarks": result.extra["count"],
             "distance_points": int(len(points)), "distance_abs_agreement_p99_mm": round(agreement, 4),
             "skin_skull": [{k: st[k] for k in ("stage", "area_inside_bone_mm2", "max_depth_inside_bone_mm")}
                            for st in result.stages]}  # fmt: skip
@@ -259,6 +264,9 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
     v = rec_info["versus_true_skin"]
     print(f"sample reconstruction vs its true skin (face regions): mean |d| {v['mean_abs_mm']} mm, "
+          f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm")  # fmt: skip
+    v = rec_info["versus_true_skin_demo"]
+    print(f"  as in the demo (without {DEMO_EXCLUDE}): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm")  # fmt: skip
     if json_path:
         write_json(json_path, result)

@@ -9,6 +9,9 @@ from pathlib import Path
 
 from facerecon import __version__
 
+#: Landmarks the demo leaves out on the bundled sample (estimated on its edentulous jaws; see docs/samples).
+DEMO_EXCLUDE = "spm2,sbm2,ol"
+
 
 class CliError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
@@ -223,8 +226,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if rc:
         return rc
     print("step 2/3: reconstruct the face from the sample's skull landmarks, Rhine & Moore F normal")
+    print(f"  leaving out {DEMO_EXCLUDE}: this cadaver has no upper teeth and no molars, so these landmarks are "
+          "estimates (docs/samples/README.md); the paper left out spm2 and sbm2 too")  # fmt: skip
     rc = _cmd_reconstruct(build_parser().parse_args([
-        "reconstruct", str(sample), "--out", str(args.out / "reconstruct"), "--sex", "F",
+        "reconstruct", str(sample), "--out", str(args.out / "reconstruct"), "--sex", "F", "--exclude", DEMO_EXCLUDE,
         "--landmarks", str(resource_path("samples", "vhf", "skull_landmarks.mrk.json")),
         "--guides", str(resource_path("samples", "vhf", "guides.json")),
     ]), prepared=keep["prepared"])  # fmt: skip
