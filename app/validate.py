@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import io
+import multiprocessing
 import os
 import statistics
 import time
@@ -138,7 +139,9 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
         how = f"dask scheduler {scheduler}"
     else:
         n = workers or max(1, min(len(cases), os.cpu_count() or 1))
-        with ProcessPoolExecutor(max_workers=n) as pool:
+        # Fresh interpreters ("spawn"): a forked child would inherit the parent's X/GL connection and VTK or
+        # Embree threads, and can hang on them.
+        with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(run_case, c, str(out), sex, build) for c in cases]
             for fut in as_completed(futures):
                 done(fut.result())
