@@ -136,10 +136,7 @@ class ClosestPoint:
         self._tree = igl.AABB()
         self._tree.init(self._v, self._f)
         self.normals = mesh.face_normals()
-        tri = mesh.vertices[mesh.faces]
-        self.centroids = tri.mean(1)
-        self.radius = float(np.linalg.norm(tri - self.centroids[:, None], axis=-1).max()) if len(tri) else 0.0
-        self._centroid_tree: cKDTree | None = None
+        self._vertex_normals: np.ndarray | None = None
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distances (N,), closest points (N, 3) and triangle ids (N,) for (N, 3) `points` (mm)."""
@@ -160,20 +157,30 @@ class ClosestPoint:
         cos = np.abs(np.einsum("ij,ij->i", _unit(offset), self.normals[tri]))
         ambiguous = np.flatnonzero((cos < 0.3) & (dist > 1e-9))
         if ambiguous.size:
-            if self._centroid_tree is None:
-                self._centroid_tree = cKDTree(self.centroids)
-            v, f = self.mesh.vertices, self.mesh.faces
-            for i in ambiguous:
-                ids = np.array(self._centroid_tree.query_ball_point(closest[i], self.radius + 1e-6), dtype=np.int64)
-                ff = f[ids]
-                cpi = _closest_on_triangles(np.repeat(closest[i : i + 1], len(ids), 0), v[ff[:, 0]], v[ff[:, 1]],
-                                            v[ff[:, 2]])  # fmt: skip
-                touching = ids[np.linalg.norm(cpi - closest[i], axis=1) < 1e-6]
-                if touching.size:
-                    s = np.sign(offset[i] @ self.normals[touching].sum(0))
-                    sign[i] = s if s != 0 else sign[i]
+            # Near an edge or a vertex the face normal can point either way; use the vertex normals interpolated
+            # at the closest point instead (they blend the normals of every triangle around that edge or vertex).
+            if self._vertex_normals is None:
+                self._vertex_normals = self.mesh.vertex_normals()
+            f = self.mesh.faces[tri[ambiguous]]
+            v = self.mesh.vertices
+            bary = _barycentric(closest[ambiguous], v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+            n = np.einsum("ij,ijk->ik", bary, self._vertex_normals[f])
+            s = np.sign(np.einsum("ij,ij->i", offset[ambiguous], n))
+            sign[ambiguous] = np.where(s != 0, s, sign[ambiguous])
         sign[sign == 0] = 1.0
         return sign * dist, closest, tri
+
+
+def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentric coordinates of points p in triangles (a, b, c), clipped to the triangle."""
+    v0, v1, v2 = b - a, c - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-300, d00 * d11 - d01 * d01, 1.0)
+    w1 = (d11 * d20 - d01 * d21) / den
+    w2 = (d00 * d21 - d01 * d20) / den
+    out = np.clip(np.stack([1.0 - w1 - w2, w1, w2], axis=1), 0.0, 1.0)
+    return out / np.maximum(out.sum(1, keepdims=True), 1e-300)
 
 
 def smoothed_normals(mesh: Mesh, points: np.ndarray, *, radius_mm: float, tree: cKDTree | None = None,
