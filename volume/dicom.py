@@ -241,39 +241,11 @@ def _frames_of(ds: Dataset, path: Path, name: str) -> list[_Frame]:
             "supported"
         )
         return [frame]
-    if per_frame_seq is None:
-        position, p1 = _numbers(ds, "ImagePositionPatient", 3)
-        orientation, p2 = _numbers(ds, "ImageOrientationPatient", 6)
-        spacing, p3 = _numbers(ds, "PixelSpacing", 2)
-        slope, intercept, has_rescale, p4 = _rescale(ds)
-        frame = _Frame(
-            index=None,
-            position=position,
-            orientation=orientation,
-            pixel_spacing=spacing,
-            slope=slope,
-            intercept=intercept,
-            has_rescale=has_rescale,
-            **common,
-        )
-        frame.problem = base_problem or p1 or p2 or p3 or p4
-        return [frame]
-
-    frames = []
-    if len(per_frame_seq) != n_frames:
-        base_problem = base_problem or (
-            f"PerFrameFunctionalGroupsSequence has {len(per_frame_seq)} items for {n_frames} frames"
-        )
-    for index, item in enumerate(per_frame_seq):
-        position, p1 = _numbers(
-            _functional_item(ds, item, "PlanePositionSequence"), "ImagePositionPatient", 3
-        )
-        orientation, p2 = _numbers(
-            _functional_item(ds, item, "PlaneOrientationSequence"), "ImageOrientationPatient", 6
-        )
-        spacing, p3 = _numbers(_functional_item(ds, item, "PixelMeasuresSequence"), "PixelSpacing", 2)
-        transform = _functional_item(ds, item, "PixelValueTransformationSequence")
-        slope, intercept, has_rescale, p4 = _rescale(transform if transform is not None else ds)
+    def frame_from(index: int | None, position_item, orientation_item, spacing_item, rescale_item) -> _Frame:
+        position, p1 = _numbers(position_item, "ImagePositionPatient", 3)
+        orientation, p2 = _numbers(orientation_item, "ImageOrientationPatient", 6)
+        spacing, p3 = _numbers(spacing_item, "PixelSpacing", 2)
+        slope, intercept, has_rescale, p4 = _rescale(rescale_item)
         frame = _Frame(
             index=index,
             position=position,
@@ -285,7 +257,25 @@ def _frames_of(ds: Dataset, path: Path, name: str) -> list[_Frame]:
             **common,
         )
         frame.problem = base_problem or p1 or p2 or p3 or p4
-        frames.append(frame)
+        return frame
+
+    if per_frame_seq is None:
+        return [frame_from(None, ds, ds, ds, ds)]
+
+    frames = []
+    if len(per_frame_seq) != n_frames:
+        base_problem = base_problem or (
+            f"PerFrameFunctionalGroupsSequence has {len(per_frame_seq)} items for {n_frames} frames"
+        )
+    for index, item in enumerate(per_frame_seq):
+        transform = _functional_item(ds, item, "PixelValueTransformationSequence")
+        frames.append(frame_from(
+            index,
+            _functional_item(ds, item, "PlanePositionSequence"),
+            _functional_item(ds, item, "PlaneOrientationSequence"),
+            _functional_item(ds, item, "PixelMeasuresSequence"),
+            transform if transform is not None else ds,
+        ))  # fmt: skip
     return frames
 
 
