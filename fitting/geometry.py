@@ -65,6 +65,25 @@ class RayCaster:
         return Hits(dist, tri, bary)
 
 
+def ray_triangles(origin: np.ndarray, direction: np.ndarray, v0: np.ndarray, e1: np.ndarray, e2: np.ndarray, *,
+                  eps: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """One ray (unit `direction`) against triangles v0 + u e1 + v e2 (Möller–Trumbore, vectorised).
+
+    Returns (t, u, v, hit) per triangle; `eps` widens the triangles and the t > 0 test by that much (0: exact).
+    """
+    p = np.cross(direction, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = origin - v0
+    u = np.einsum("ij,ij->i", s, p) * inv
+    q = np.cross(s, e1)
+    w = (q @ direction) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u >= -eps) & (w >= -eps) & (u + w <= 1 + eps) & (t > eps)
+    return t, u, w, hit
+
+
 def brute_force_first_hit(mesh: Mesh, origins: np.ndarray, directions: np.ndarray) -> Hits:
     """Reference ray caster: every ray against every triangle (Möller–Trumbore, vectorised per ray)."""
     v = mesh.vertices[mesh.faces]
@@ -75,16 +94,7 @@ def brute_force_first_hit(mesh: Mesh, origins: np.ndarray, directions: np.ndarra
     tri = np.full(len(origins), -1, np.int64)
     bary = np.zeros((len(origins), 2))
     for k, (o, d) in enumerate(zip(origins, dirs, strict=True)):
-        p = np.cross(d, e2)
-        det = np.einsum("ij,ij->i", e1, p)
-        ok = np.abs(det) > 1e-12
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        s = o - v0
-        u = np.einsum("ij,ij->i", s, p) * inv
-        q = np.cross(s, e1)
-        w = (q @ d) * inv
-        t = np.einsum("ij,ij->i", e2, q) * inv
-        good = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 0)
+        t, u, w, good = ray_triangles(o, d, v0, e1, e2)
         if np.any(good):
             i = np.flatnonzero(good)[np.argmin(t[good])]
             dist[k], tri[k], bary[k] = t[i], i, (u[i], w[i])

@@ -35,7 +35,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import Delaunay, cKDTree
 
-from facerecon.fitting.geometry import ClosestPoint
+from facerecon.fitting.geometry import ClosestPoint, ray_triangles
 from facerecon.fitting.landmarks import LandmarkSet, load_catalogue, write_markups
 from facerecon.volume.mesh import Mesh, atomic_write_bytes
 
@@ -132,17 +132,7 @@ class RayCaster:
                 cand &= (self.lo[:, k] <= origin[k] + 1e-9) & (self.hi[:, k] >= origin[k] - 1e-9)
         f = self.f[cand]
         v0 = self.v[f[:, 0]]
-        e1, e2 = self.v[f[:, 1]] - v0, self.v[f[:, 2]] - v0
-        p = np.cross(d, e2)
-        det = np.einsum("ij,ij->i", e1, p)
-        ok = np.abs(det) > 1e-12
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        s = origin - v0
-        u = np.einsum("ij,ij->i", s, p) * inv
-        q = np.cross(s, e1)
-        v = (q @ d) * inv
-        t = np.einsum("ij,ij->i", e2, q) * inv
-        hit = ok & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1 + 1e-9) & (t > 1e-9)
+        t, _, _, hit = ray_triangles(origin, d, v0, self.v[f[:, 1]] - v0, self.v[f[:, 2]] - v0, eps=1e-9)
         if not hit.any():
             return None
         return origin + t[hit].min() * d
