@@ -43,9 +43,11 @@ def _plotter(shape: tuple[int, int], window_size: tuple[int, int]):
     return pv.Plotter(off_screen=True, shape=shape, window_size=list(window_size), border=False)
 
 
-def _set_view(plotter, centre: np.ndarray, radius: float, view: str) -> None:
-    direction, up = VIEWS[view]
-    direction = direction / np.linalg.norm(direction)
+def _set_view(plotter, centre: np.ndarray, radius: float, view: str | tuple) -> None:
+    """Camera on `view` (a VIEWS name, or ``(direction towards the camera, up)`` in LPS) around `centre`."""
+    direction, up = VIEWS[view] if isinstance(view, str) else view
+    direction = np.asarray(direction, float) / np.linalg.norm(direction)
+    up = tuple(float(c) for c in up)
     plotter.camera.focal_point = centre.tolist()
     plotter.camera.position = (centre + direction * radius * 3.2).tolist()
     plotter.camera.up = up
@@ -133,6 +135,69 @@ def render_reconstruction(
                 plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
             _set_view(plotter, centre, radius * 0.8, view)
+        image = plotter.screenshot(return_img=True)
+    finally:
+        plotter.close()
+    _write_png(image, path, provenance)
+    return path
+
+
+def render_landmarks(
+    skull: Mesh, landmarks, path: str | Path, *, title: str = "", confidence: dict[str, float] | None = None,
+    frame=None, scalars: np.ndarray | None = None, window_size=(1600, 820), provenance: dict[str, str] | None = None,
+) -> Path:
+    """Labelled front and side views of skull landmarks (a LandmarkSet), coloured by confidence when given.
+
+    `frame` (a head frame) turns the cameras to the head's own front and left, so a tilted head is seen square.
+    Undefined landmarks are listed in the corner instead of drawn.
+    """
+    import pyvista as pv
+
+    path = Path(path)
+    plotter = _plotter((1, 2), window_size)
+    try:
+        skull_pv = to_pyvista(skull, normals=False)
+        if scalars is not None:
+            skull_pv.point_data["part"] = scalars
+        defined = [i for i, s in enumerate(landmarks.status) if s != "undefined"]
+        missing = [landmarks.names[i] for i, s in enumerate(landmarks.status) if s == "undefined"]
+        pts = landmarks.points_lps[defined]
+        labels = [landmarks.names[i] for i in defined]
+        conf = np.array([confidence.get(n, 1.0) for n in labels]) if confidence else None
+        lo, hi = skull.vertices.min(0), skull.vertices.max(0)
+        centre = 0.5 * (lo + hi)
+        radius = 0.5 * float(np.linalg.norm(hi - lo))
+        if len(pts):
+            centre = 0.5 * (centre + pts.mean(0))
+        if frame is not None:
+            views = {"front": (frame.anterior, frame.superior), "left": (frame.left, frame.superior)}
+        else:
+            views = {k: VIEWS[k] for k in ("front", "left")}
+        for col, (view, camera) in enumerate(views.items()):
+            plotter.subplot(0, col)
+            plotter.set_background("#1d232b")
+            kw = {"scalars": "part", "cmap": ["#f2ebd1", "#d9c48c"], "show_scalar_bar": False} if scalars is not None \
+                else {"color": BONE_RGB}
+            plotter.add_mesh(skull_pv, smooth_shading=True, specular=0.2, **kw)
+            if len(pts):
+                # Only the landmarks on the camera's side are labelled (the others would be hidden by bone).
+                facing = (pts - centre) @ np.asarray(camera[0], float) > -25.0
+                cloud = pv.PolyData(pts[facing])
+                if conf is not None:
+                    cloud.point_data["confidence"] = conf[facing]
+                    plotter.add_mesh(cloud, scalars="confidence", cmap="RdYlGn", clim=(0, 1), point_size=12,
+                                     render_points_as_spheres=True,
+                                     scalar_bar_args={"title": "confidence", "color": "white"})  # fmt: skip
+                else:
+                    plotter.add_mesh(cloud, color="#e8463a", point_size=12, render_points_as_spheres=True)
+                plotter.add_point_labels(pts[facing], [t for t, f in zip(labels, facing, strict=True) if f],
+                                         font_size=11, point_size=1, shape_opacity=0.55, text_color="white",
+                                         always_visible=True)  # fmt: skip
+            text = f"{title}  {view}".strip()
+            if missing and col == 0:
+                text += "\nundefined (not in the scan): " + ", ".join(missing)
+            plotter.add_text(text, font_size=10, color="white")
+            _set_view(plotter, centre, radius * 0.75, camera)
         image = plotter.screenshot(return_img=True)
     finally:
         plotter.close()

@@ -743,6 +743,7 @@ def read_nrrd(path: str | Path) -> Volume:
     path = Path(path)
     fields, pairs, listed, offset = _read_nrrd_header(path)
     warnings: list[str] = []
+    orientation_known = True
 
     def need(key: str) -> str:
         if key not in fields:
@@ -844,6 +845,7 @@ def read_nrrd(path: str | Path) -> Volume:
             "NRRD header has no 'space directions': orientation unknown, LPS axes assumed "
             "(i -> left, j -> posterior, k -> superior)"
         )
+        orientation_known = False
         direction = np.eye(3)
         spacing = np.ones(3)
         origin = np.zeros(3)
@@ -893,6 +895,7 @@ def read_nrrd(path: str | Path) -> Volume:
     meta: dict[str, Any] = {
         "source": str(path),
         "format": "nrrd",
+        "orientation_known": orientation_known,
         "warnings": warnings + more,
         "header": dict(fields),
         "key_values": pairs,
@@ -1009,6 +1012,7 @@ def read_nifti(path: str | Path) -> Volume:
             problem = _one_line(exc).replace(str(path), "the file")
             raise VolumeError(path, f"cannot read NIfTI data: corrupted or truncated ({problem})") from None
     warnings: list[str] = []
+    orientation_known = True
     sform, scode = header.get_sform(coded=True)
     qform, qcode = header.get_qform(coded=True)
     if scode and scode > 0:
@@ -1023,6 +1027,7 @@ def read_nifti(path: str | Path) -> Volume:
             "NIfTI has neither sform nor qform (both codes 0): orientation unknown, voxel sizes from "
             "pixdim and LPS axes assumed (i -> left, j -> posterior, k -> superior)"
         )
+        orientation_known = False
     unit = header.get_xyzt_units()[0]
     to_mm = _UNIT_TO_MM.get(unit, 1.0)
     if unit not in _UNIT_TO_MM:
@@ -1044,6 +1049,7 @@ def read_nifti(path: str | Path) -> Volume:
     meta: dict[str, Any] = {
         "source": str(path),
         "format": "nifti",
+        "orientation_known": orientation_known,
         "warnings": warnings,
         "affine_source": source,
         "sform_code": int(scode or 0),
