@@ -23,6 +23,9 @@ TARGETS = {
     "refit_build_s_max": 1.0,
     "refit_one_landmark_s_max": 0.05,
     "distance_vs_vtk_min": 3.0,
+    "landmarks_after_extract_s_max": 5.0,
+    "landmarks_mean_error_mm_max": 3.0,
+    "landmarks_max_error_mm_max": 8.0,
 }
 
 
@@ -151,6 +154,63 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     return seconds, ratios, info
 
 
+def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
+    """Automatic landmarks on the bundled sample: time after extraction (the `landmarks` command on an extract
+    folder, picture included), accuracy against the sample's reference, and the same on a turned and a coarser
+    copy of the sample (the reference moved with it)."""
+    import dataclasses
+
+    import numpy as np
+    from scipy import ndimage
+
+    from facerecon.extract import run_extract
+    from facerecon.fitting.autolandmarks import FieldOfView, detect_landmarks
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.fitting.register import rotation_about
+    from facerecon.landmarks import LandmarksJob, run_landmarks
+    from facerecon.resources import resource_path
+    from facerecon.volume.io import load_volume
+    from facerecon.volume.surfaces import extract_surfaces
+
+    sample = resource_path("samples", "vhf")
+    reference = read_markups(sample / "skull_landmarks.mrk.json")
+    seconds: dict[str, float] = {}
+    info: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="facerecon-bench-lm-") as tmp:
+        run_extract(sample / "vhf_head_1mm.mha", Path(tmp) / "extract")
+        seconds["landmarks_after_extract"], record = _median_time(
+            lambda: run_landmarks(LandmarksJob(Path(tmp) / "extract", Path(tmp) / "lm")), repeat)
+    seconds["landmarks_detect"] = record["timings_s"]["detect"]
+    seconds["landmarks_write_and_render"] = record["timings_s"]["write_and_render"]
+
+    def errors(volume, mapping=lambda p: p) -> dict[str, Any]:
+        det = detect_landmarks(extract_surfaces(volume).skull, field_of_view=FieldOfView.of(volume))
+        e = {n: float(np.linalg.norm(det.landmarks[n] - mapping(reference[n][None])[0]))
+             for n in reference.names if n in det.landmarks}  # fmt: skip
+        v = np.array(list(e.values()))
+        worst = sorted(e, key=e.get)[-3:][::-1]
+        return {"mean_mm": round(float(v.mean()), 2), "max_mm": round(float(v.max()), 2),
+                "worst": {n: [round(e[n], 2), det.confidence[n]] for n in worst},
+                "undefined": [n for n in reference.names if n not in det.landmarks]}  # fmt: skip
+
+    volume = load_volume(sample / "vhf_head_1mm.mha")
+    info["sample"] = errors(volume)
+    centre = volume.ijk_to_lps[:3, :3] @ ((np.array(volume.shape_ijk) - 1) / 2) + volume.ijk_to_lps[:3, 3]
+    for label, R in (("pitch_20", rotation_about([1, 0, 0], 20.0)),
+                     ("yaw_15_roll_-15", rotation_about([0, 0, 1], 15.0) @ rotation_about([0, 1, 0], -15.0))):
+        turned = dataclasses.replace(volume, direction=R @ volume.direction,
+                                     origin=R @ (volume.origin - centre) + centre)  # fmt: skip
+        info[label] = errors(turned, lambda p, R=R: (p - centre) @ R.T + centre)
+    hu = ndimage.zoom(ndimage.uniform_filter(volume.hu.astype(np.float32), size=2), (volume.spacing / 2.0)[::-1],
+                      order=1)  # fmt: skip
+    n_old, n_new = np.array(volume.hu.shape[::-1]), np.array(hu.shape[::-1])
+    info["voxels_2mm"] = errors(dataclasses.replace(volume, hu=hu, spacing=volume.spacing * (n_old - 1) / (n_new - 1)))
+    info["reference_note"] = ("the reference skull's landmarks were mapped from this sample's reference, so the "
+                              "'sample' row is in-sample for the landmarks no rule refines; the other rows test that "
+                              "the landmarks move with the head")  # fmt: skip
+    return seconds, info
+
+
 def find_data_dir(data_dir: str | Path | None) -> Path:
     """The shared data folder: `data_dir`, $FACERECON_DATA, or ../shared/data from here or from the checkout."""
     candidates = [Path(data_dir)] if data_dir else []
@@ -229,12 +289,16 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     rec_seconds, rec_ratios, rec_info = bench_reconstruction(repeat)
     seconds.update(rec_seconds)
     ratios.update(rec_ratios)
+    print("automatic landmarks on the bundled sample ...")
+    lm_seconds, lm_info = bench_landmarks(repeat)
+    seconds.update(lm_seconds)
     result = {
         "seconds": {k: round(v, 4) for k, v in seconds.items()},
         "ratios": {k: round(v, 2) for k, v in ratios.items()},
         "memory_mb": memory,
         "counts": counts,
         "reconstruction": rec_info,
+        "landmarks": lm_info,
         "targets": TARGETS,
         "input": str(dicom),
         "shape_kji": list(volume.hu.shape),
@@ -260,6 +324,10 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         ("refit_build <= 1 s", seconds["refit_build"] <= TARGETS["refit_build_s_max"]),
         ("refit_one_landmark <= 0.05 s", seconds["refit_one_landmark"] <= TARGETS["refit_one_landmark_s_max"]),
         ("distance_vs_vtk >= 3", ratios["distance_vs_vtk"] >= TARGETS["distance_vs_vtk_min"]),
+        ("landmarks_after_extract <= 5 s",
+         seconds["landmarks_after_extract"] <= TARGETS["landmarks_after_extract_s_max"]),
+        ("landmarks mean <= 3 mm, max <= 8 mm",
+         lm_info["sample"]["mean_mm"] <= 3.0 and lm_info["sample"]["max_mm"] <= 8.0),
     ]  # fmt: skip
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
     v = rec_info["versus_true_skin"]
@@ -268,6 +336,10 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     v = rec_info["versus_true_skin_demo"]
     print(f"  as in the demo (without {DEMO_EXCLUDE}): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm")  # fmt: skip
+    for label, e in lm_info.items():
+        if isinstance(e, dict):
+            print(f"automatic landmarks vs reference, {label}: mean {e['mean_mm']} mm, max {e['max_mm']} mm "
+                  f"(worst {', '.join(f'{n} {v[0]} mm conf {v[1]}' for n, v in e['worst'].items())})")
     if json_path:
         write_json(json_path, result)
         print(f"wrote {json_path}")

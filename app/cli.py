@@ -60,11 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--smooth", type=_non_negative_int, default=0, help="windowed-sinc iterations (default 0)")
     ex.add_argument("--no-preview", action="store_true", help="skip preview.png")
 
+    lm = sub.add_parser("landmarks", help="automatic skull landmarks with confidences (no clicks)")
+    lm.add_argument("input", type=Path, help="the CT (DICOM folder or file, .mha, .nrrd, .nii) or an extract folder")
+    lm.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
+    lm.add_argument("--series", metavar="UID", help="DICOM SeriesInstanceUID to use")
+    lm.add_argument("--no-render", action="store_true", help="skip landmarks.png")
+
     rc = sub.add_parser("reconstruct", help="fit the template head to a CT's skull from its landmarks")
     rc.add_argument("input", type=Path, help="the CT (DICOM folder or file, .mha, .nrrd, .nii)")
     rc.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
-    rc.add_argument("--landmarks", type=Path, help="skull landmarks, 3D Slicer markups JSON (.mrk.json)")
-    rc.add_argument("--guides", type=Path, help="hint guides (guides.json: nasal aperture, spine, canines, CEJ)")
+    rc.add_argument("--landmarks", type=Path,
+                    help="skull landmarks, 3D Slicer markups JSON (.mrk.json); default: placed automatically")
+    rc.add_argument("--guides", type=Path, help="hint guides (guides.json: nasal aperture, spine, canines, CEJ); "
+                    "default: measured with the automatic landmarks, or none with --landmarks")
     rc.add_argument("--table", default="rhine1984", help="shipped tissue-depth table (default rhine1984)")
     rc.add_argument("--table-csv", type=Path, help="your own tissue-depth table (CSV; overrides --table)")
     rc.add_argument("--sex", choices=("F", "M"), default="F", help="table column: sex (default F)")
@@ -88,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     va = sub.add_parser("validate", help="reconstruct and evaluate many CTs: one row per case and a summary")
     va.add_argument("inputs", type=Path, nargs="+", metavar="INPUT", help="CTs (DICOM folders or volume files)")
     va.add_argument("--out", type=Path, required=True, help="output folder: cases.csv, summary.json, one per case")
-    va.add_argument("--landmarks-dir", type=Path, help="folder with <case>.mrk.json (and <case>.guides.json)")
+    va.add_argument("--landmarks-dir", type=Path, help="folder with <case>.mrk.json (and <case>.guides.json); "
+                    "cases without one are landmarked automatically")
     va.add_argument("--sex", choices=("F", "M"), default="F")
     va.add_argument("--build", choices=("slender", "normal", "obese"), default="normal")
     va.add_argument("--workers", type=_positive_int, help="worker processes (default: one per core)")
@@ -132,6 +141,30 @@ def _cmd_extract(args: argparse.Namespace, keep: dict | None = None) -> int:
     return 0
 
 
+def _cmd_landmarks(args: argparse.Namespace) -> int:
+    from facerecon.landmarks import LandmarksJob, run_landmarks
+    from facerecon.progress import TerminalProgress
+
+    progress = TerminalProgress("landmarks")
+    try:
+        record = run_landmarks(LandmarksJob(args.input, args.out, series_uid=args.series, render=not args.no_render),
+                               progress=progress)  # fmt: skip
+    finally:
+        progress.done()
+    lms = record["landmarks"]
+    defined = [n for n, v in lms.items() if v["status"] == "defined"]
+    low = [n for n in defined if lms[n]["confidence"] < 0.3]
+    o = record["orientation"]
+    print(f"{len(defined)} of {len(lms)} landmarks placed; undefined (not in the scan): "
+          f"{', '.join(record['undefined']) or 'none'}")  # fmt: skip
+    print(f"low confidence (< 0.3, check these): {', '.join(low) or 'none'}")
+    print(f"head vs scanner axes: pitch {o['pitch_deg']:+.1f}, roll {o['roll_deg']:+.1f}, yaw {o['yaw_deg']:+.1f} deg "
+          f"({o['anterior_from']})")  # fmt: skip
+    print(f"wrote {args.out}/" + ", ".join(record["outputs"]))
+    print(f"total {record['timings_s']['total']:.1f} s (detection {record['timings_s']['detect']:.1f} s)")
+    return 0
+
+
 def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
     from facerecon.fitting.hints import HintOptions
     from facerecon.progress import TerminalProgress
@@ -152,6 +185,10 @@ def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
     finally:
         progress.done()
     stages = record["skin_skull"]
+    auto = record["landmarks_file"]
+    if auto.get("automatic"):
+        print(f"automatic landmarks: {len(auto['undefined'])} undefined ({', '.join(auto['undefined']) or 'none'}), "
+              f"{len(auto['low_confidence'])} below confidence 0.3 ({', '.join(auto['low_confidence']) or 'none'})")
     print(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
           f"table {record['table']['name']} {args.sex} {args.build}")  # fmt: skip
     for st in stages:
@@ -258,7 +295,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from facerecon.fitting.tables import TableError
     from facerecon.fitting.warp import WarpError
 
-    handlers = {"extract": _cmd_extract, "reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate,
+    handlers = {"extract": _cmd_extract, "landmarks": _cmd_landmarks, "reconstruct": _cmd_reconstruct,
+                "evaluate": _cmd_evaluate,
                 "validate": _cmd_validate, "demo": _cmd_demo, "bench": _cmd_bench}  # fmt: skip
     user_errors = (VolumeError, SurfaceError, CliError, LandmarkError, TableError, WarpError, ReconstructionError,
                    GuideError)  # fmt: skip

@@ -11,7 +11,7 @@ import numpy as np
 
 from facerecon.extract import scaled
 from facerecon.fitting.geometry import ClosestPoint
-from facerecon.fitting.hints import HintOptions, load_guides
+from facerecon.fitting.hints import Guides, HintOptions, load_guides
 from facerecon.fitting.landmarks import LandmarkError, read_markups, write_markups
 from facerecon.fitting.reconstruct import (
     NoLandmarksError,
@@ -22,6 +22,7 @@ from facerecon.fitting.reconstruct import (
 )
 from facerecon.fitting.tables import load_table
 from facerecon.fitting.template import load_template
+from facerecon.landmarks import atlas_provenance, detect_on, write_detection
 from facerecon.provenance import environment, hash_input, sha256_file, write_json
 from facerecon.volume.io import Progress, load_volume
 from facerecon.volume.mesh import Mesh, atomic_write_bytes, write_ply
@@ -82,6 +83,24 @@ def write_obj(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, path: Path, comme
     atomic_write_bytes(path, [("\n".join(lines) + "\n").encode("ascii")])
 
 
+def _landmark_source(job: ReconstructJob, detection) -> dict[str, Any]:
+    """Where the skull landmarks came from: the user's file, or the automatic detector with its confidences."""
+    if detection is None:
+        return {"path": str(job.landmarks.resolve()), "sha256": sha256_file(job.landmarks), "automatic": False}
+    summary = detection.summary()
+    return {
+        "automatic": True,
+        "method": summary["method"],
+        "atlas": atlas_provenance(),
+        "confidence": detection.confidence,
+        "reasons": detection.reasons,
+        "undefined": summary["undefined"],
+        "low_confidence": [n for n, c in detection.confidence.items() if c < 0.3 and n not in summary["undefined"]],
+        "orientation": summary["orientation"],
+        "registration": summary["registration"],
+    }
+
+
 def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, prepared=None) -> dict[str, Any]:
     """Everything `facerecon reconstruct` does; returns the record written to ``reconstruction.json``.
 
@@ -90,13 +109,8 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
     """
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    if job.landmarks is None:
-        raise NoLandmarksError(
-            f"{job.input}: automatic skull landmarks are not available yet; pass --landmarks FILE.mrk.json "
-            "(3D Slicer markups, LPS) with the skull landmarks of this CT"
-        )
     check_exclusions(job.exclude)
-    landmarks = read_markups(job.landmarks)
+    landmarks = read_markups(job.landmarks) if job.landmarks is not None else None
     guides = load_guides(job.guides) if job.guides else None
     table = load_table(job.table, csv_path=job.table_csv)
     template = load_template()
@@ -109,6 +123,17 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
         timings["extract"] = time.perf_counter() - t
     else:
         volume, surfaces = prepared
+    detection = None
+    if landmarks is None:
+        if progress:
+            progress(0.7, "placing the skull landmarks automatically")
+        t = time.perf_counter()
+        detection = detect_on(volume, surfaces.skull)
+        landmarks = detection.landmarks
+        if guides is None:
+            guides = Guides(dict(detection.guides), source="automatic (facerecon landmarks)",
+                            info={"notes": detection.guide_notes})  # fmt: skip
+        timings["landmarks"] = time.perf_counter() - t
     if progress:
         progress(0.72, "fitting the template")
     t = time.perf_counter()
@@ -138,7 +163,14 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
     write_obj(result.mesh, template.uv, template.face_uv, out / "reconstruction.obj", comments)
     prov = {"tool": "facerecon reconstruct", "input_sha256": ct_hash["sha256"],
             "template_version": template.info.get("version")}  # fmt: skip
-    write_markups(result.skull_landmarks, out / "skull_landmarks.mrk.json", name="skull landmarks", provenance=prov)
+    auto_files: dict[str, str] = {}
+    if detection is not None:
+        # The detector's own files: all 38 landmarks (undefined ones too) with confidences, the guides, the picture.
+        auto_files = write_detection(detection, surfaces.skull, out, render=job.preview, title=job.input.name,
+                                     provenance={**prov, "atlas": atlas_provenance()})  # fmt: skip
+    else:
+        write_markups(result.skull_landmarks, out / "skull_landmarks.mrk.json", name="skull landmarks",
+                      provenance=prov)  # fmt: skip
     write_markups(result.skin_targets, out / "skin_targets.mrk.json", name="skin targets", provenance=prov)
     if job.preview:
         if progress:
@@ -155,10 +187,10 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
     record = {
         "tool": "facerecon reconstruct",
         "input": {**ct_hash, "format": volume.meta.get("format")},
-        "landmarks_file": {"path": str(job.landmarks.resolve()), "sha256": sha256_file(job.landmarks),
-                           "automatic": False},  # fmt: skip
+        "landmarks_file": _landmark_source(job, detection),
         "guides_file": ({"path": str(job.guides.resolve()), "sha256": sha256_file(job.guides)} if job.guides
-                        else None),  # fmt: skip
+                        else {"automatic": True, "points": sorted(guides.points), "notes": guides.info.get("notes")}
+                        if detection is not None else None),  # fmt: skip
         "parameters": {
             "sex": job.sex, "build": job.build, "exclude": list(job.exclude), "allow_fallback": job.allow_fallback,
             "normal_radius_mm": job.normal_radius_mm, "extra_landmarks": job.extra_landmarks,
@@ -180,6 +212,7 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
             "reconstruction.ply": "fitted head, template vertex order, LPS mm, per-vertex region code",
             "reconstruction.obj": "the same with the template's texture coordinates",
             "skull_landmarks.mrk.json": "skull landmarks used (3D Slicer markups, LPS)",
+            **auto_files,
             "skin_targets.mrk.json": "skin targets (catalogue ids) after depths, extra landmarks and hints",
             **({"preview.png": "front and left: reconstruction over the skull, and over the true skin"}
                if job.preview else {}),  # fmt: skip

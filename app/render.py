@@ -154,6 +154,7 @@ def render_landmarks(
     import pyvista as pv
 
     path = Path(path)
+
     plotter = _plotter((1, 2), window_size)
     try:
         skull_pv = to_pyvista(skull, normals=False)
@@ -181,13 +182,15 @@ def render_landmarks(
             plotter.add_mesh(skull_pv, smooth_shading=True, specular=0.2, **kw)
             if len(pts):
                 # Only the landmarks on the camera's side are labelled (the others would be hidden by bone).
-                facing = (pts - centre) @ np.asarray(camera[0], float) > -25.0
+                facing = (pts - centre) @ np.asarray(camera[0], float) > (-25.0 if view == "front" else 0.0)
                 cloud = pv.PolyData(pts[facing])
                 if conf is not None:
                     cloud.point_data["confidence"] = conf[facing]
+                    bar = {"title": "confidence", "color": "white", "vertical": True, "position_x": 0.88,
+                           "position_y": 0.25, "height": 0.5, "width": 0.06}  # fmt: skip
                     plotter.add_mesh(cloud, scalars="confidence", cmap="RdYlGn", clim=(0, 1), point_size=12,
-                                     render_points_as_spheres=True,
-                                     scalar_bar_args={"title": "confidence", "color": "white"})  # fmt: skip
+                                     render_points_as_spheres=True, show_scalar_bar=col == 1,
+                                     scalar_bar_args=bar)  # fmt: skip
                 else:
                     plotter.add_mesh(cloud, color="#e8463a", point_size=12, render_points_as_spheres=True)
                 plotter.add_point_labels(pts[facing], [t for t, f in zip(labels, facing, strict=True) if f],
@@ -197,7 +200,7 @@ def render_landmarks(
             if missing and col == 0:
                 text += "\nundefined (not in the scan): " + ", ".join(missing)
             plotter.add_text(text, font_size=10, color="white")
-            _set_view(plotter, centre, radius * 0.75, camera)
+            _set_view(plotter, centre, radius * 0.85, camera)
         image = plotter.screenshot(return_img=True)
     finally:
         plotter.close()

@@ -1,5 +1,8 @@
 """`facerecon validate`: the whole pipeline over many CTs, one row per case and a summary, in parallel.
 
+A case with a landmark file (``--landmarks-dir``) uses it; every other case is fully automatic (landmarks placed
+by :mod:`facerecon.fitting.autolandmarks`, their undefined and low-confidence ones listed in its row).
+
 Cases run in worker processes (``--workers``) or on an existing dask.distributed cluster (``--scheduler``). A
 case that fails becomes a row with its error; it never stops the others.
 """
@@ -23,8 +26,8 @@ from facerecon.provenance import environment, write_json
 from facerecon.volume.mesh import atomic_write_bytes
 
 COLUMNS = ("case", "status", "within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm",
-           "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "landmarks", "seconds",
-           "input", "error")  # fmt: skip
+           "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "landmarks", "undefined_landmarks",
+           "low_confidence_landmarks", "seconds", "input", "error")  # fmt: skip
 SUMMARY_KEYS = ("within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm", "hausdorff_mm")
 
 
@@ -64,12 +67,17 @@ def run_case(case: Case, out_dir: str, sex: str, build: str) -> dict[str, Any]:
     from facerecon.reconstruct import ReconstructJob, run_reconstruct
 
     t0 = time.perf_counter()
-    row: dict[str, Any] = {"case": case.name, "input": str(case.input), "landmarks": "file" if case.landmarks else ""}
+    row: dict[str, Any] = {"case": case.name, "input": str(case.input),
+                           "landmarks": "file" if case.landmarks else "automatic"}  # fmt: skip
     folder = Path(out_dir) / case.name
     try:
         job = ReconstructJob(input=case.input, out=folder, landmarks=case.landmarks, guides=case.guides, sex=sex,
                              build=build, preview=False)  # fmt: skip
-        run_reconstruct(job)
+        record = run_reconstruct(job)
+        source = record["landmarks_file"]
+        if source.get("automatic"):
+            row["undefined_landmarks"] = " ".join(source["undefined"])
+            row["low_confidence_landmarks"] = " ".join(source["low_confidence"])
         m = run_evaluate(folder)
         row.update({k: m[k] for k in SUMMARY_KEYS + ("median_abs_mm", "p95_abs_mm")})
         row["truth_within_2_5mm_pct"] = m["truth_to_reconstruction"]["within_2_5mm_pct"]

@@ -50,7 +50,7 @@ from facerecon.fitting.skull_atlas import CRANIUM, MANDIBLE, SkullAtlas, load_at
 from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 
-__all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions"]
+__all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView"]
 
 #: Helper points of the reference skull that are not catalogue landmarks.
 HELPERS = ("po_L", "po_R", "cd_L", "cd_R")
@@ -70,6 +70,26 @@ class DetectOptions:
     jaw_angles_deg: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0)  # starting jaw openings
     rules: bool = True
     axes_known: bool = True  # the volume's patient axes are trustworthy (false for raw volumes without orientation)
+
+
+@dataclass(frozen=True)
+class FieldOfView:
+    """The scanned box: the CT grid's voxel-to-LPS matrix and its (i, j, k) size."""
+
+    ijk_to_lps: np.ndarray
+    shape_ijk: tuple[int, int, int]
+    margin_voxels: float = 2.0
+
+    @classmethod
+    def of(cls, volume: Volume) -> FieldOfView:
+        return cls(np.asarray(volume.ijk_to_lps, float), tuple(int(n) for n in volume.shape_ijk))
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """True for LPS points at least `margin_voxels` inside the box on every axis."""
+        m = np.linalg.inv(self.ijk_to_lps)
+        ijk = np.atleast_2d(points) @ m[:3, :3].T + m[:3, 3]
+        hi = np.array(self.shape_ijk, float) - 1.0 - self.margin_voxels
+        return np.all((ijk >= self.margin_voxels) & (ijk <= hi), axis=1)
 
 
 @dataclass
@@ -362,13 +382,13 @@ def _lowest(surf: _Surface, centre_h, half_y: float, why: str):
     return surf.frame.point(hits[j][None])[0], 1.0, why
 
 
-def detect_landmarks(skull: Mesh, *, volume: Volume | None = None, atlas: SkullAtlas | None = None,
+def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, atlas: SkullAtlas | None = None,
                      options: DetectOptions = DetectOptions(),
                      registration: Registration | None = None) -> Detection:  # fmt: skip
     """Place the catalogue's 38 skull landmarks on `skull` (LPS mm) with confidences and reasons.
 
-    `volume` (the CT the skull came from) lets the detector tell anatomy that is missing from anatomy that is cut
-    off by the scanned box: a landmark whose surroundings (its 15 mm on the reference, as registered) lie more than
+    `field_of_view` (the CT's grid, :meth:`FieldOfView.of`) lets the detector tell anatomy that is missing from
+    anatomy that is cut off by the scanned box: a landmark whose surroundings (its 15 mm on the reference, as registered) lie more than
     a quarter outside the box, or which itself lies within two voxels of its faces, is undefined.
     """
     t0 = time.perf_counter()
@@ -379,7 +399,7 @@ def detect_landmarks(skull: Mesh, *, volume: Volume | None = None, atlas: SkullA
     names = skull_landmark_ids() + [h for h in HELPERS if h in atlas.landmarks.names]
     sample_tree = {p: cKDTree(reg.points[reg.parts == p]) for p in (CRANIUM, MANDIBLE)}
     paired, resid = reg.info["_paired"], reg.info["_residual"]
-    inside = None if volume is None else _inside_scan(volume)
+    inside = None if field_of_view is None else field_of_view.inside
     pos, conf, why, status = {}, {}, {}, {}
     for name in names:
         if name not in atlas.landmarks:
@@ -467,18 +487,6 @@ def detect_landmarks(skull: Mesh, *, volume: Volume | None = None, atlas: SkullA
                           "total": round(time.perf_counter() - t0, 3)}}  # fmt: skip
     return Detection(lm, {n: conf[n] for n in catalogue}, {n: why[n] for n in catalogue}, guides, notes,
                      orientation, frame, info)  # fmt: skip
-
-
-def _inside_scan(volume: Volume, margin_voxels: float = 2.0):
-    """A test for LPS points: inside the scanned box by at least `margin_voxels` on every axis."""
-    m = volume.lps_to_ijk
-    hi = np.array(volume.shape_ijk, float) - 1.0 - margin_voxels
-
-    def inside(points: np.ndarray) -> np.ndarray:
-        ijk = np.atleast_2d(points) @ m[:3, :3].T + m[:3, 3]
-        return np.all((ijk >= margin_voxels) & (ijk <= hi), axis=1)
-
-    return inside
 
 
 def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadFrame, pos, conf, why, status) -> None:

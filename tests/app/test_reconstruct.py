@@ -137,10 +137,23 @@ def _bad(args: list[str], capsys) -> str:
     return err[0]
 
 
-def test_without_landmarks_is_one_clear_line(tmp_path, capsys):
-    line = _bad(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(tmp_path)], capsys)
-    assert "--landmarks" in line
-    assert not any(tmp_path.iterdir())
+def test_without_landmarks_runs_automatically(tmp_path, capsys):
+    """No --landmarks: the landmarks are placed automatically and the record says so, with confidences."""
+    out = tmp_path / "auto"
+    assert main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--sex", "F",
+                 "--no-preview"]) == 0  # fmt: skip
+    record = json.loads((out / "reconstruction.json").read_text())
+    source = record["landmarks_file"]
+    assert source["automatic"] is True and source["atlas"]["version"].startswith("skull-template")
+    assert set(source["confidence"]) == set(record["skull_landmarks"]) and source["undefined"] == []
+    assert all(0.0 <= c <= 1.0 for c in source["confidence"].values())
+    # The automatic guides were measured and used by the hints.
+    assert record["guides_file"]["automatic"] is True and "nasal_aperture_L" in record["guides_file"]["points"]
+    assert (out / "guides.json").is_file() and "automatic landmarks" in capsys.readouterr().out
+    # A bad input still fails in one line, writing nothing.
+    bad = tmp_path / "bad"
+    line = _bad(["reconstruct", str(tmp_path / "missing.mha"), "--out", str(bad)], capsys)
+    assert "missing.mha" in line and not bad.exists()
 
 
 def test_bad_exclude_and_table(tmp_path, capsys):

@@ -24,26 +24,33 @@ def cases(tmp_path_factory):
         shutil.copy(SAMPLE / "vhf_head_1mm.mha", root / f"{name}.mha")
     shutil.copy(SAMPLE / "skull_landmarks.mrk.json", lm / "caseA.mrk.json")
     shutil.copy(SAMPLE / "guides.json", lm / "caseA.guides.json")
-    # caseB has no landmark file: with automatic landmarks not yet available it must fail alone, clearly.
+    # caseB has no landmark file: it runs fully automatically. caseC is not a CT: it must fail alone, clearly.
+    (root / "caseC.mha").write_text("not a MetaImage header\n")
     return root, lm
 
 
 def test_processes_one_row_per_case_and_failures_kept(cases, tmp_path, capsys):
     root, lm = cases
     out = tmp_path / "val"
-    rc = main(["validate", str(root / "caseA.mha"), str(root / "caseB.mha"), "--out", str(out),
-               "--landmarks-dir", str(lm), "--workers", "2"])  # fmt: skip
+    rc = main(["validate", str(root / "caseA.mha"), str(root / "caseB.mha"), str(root / "caseC.mha"),
+               "--out", str(out), "--landmarks-dir", str(lm), "--workers", "2"])  # fmt: skip
     assert rc == 0
     with (out / "cases.csv").open() as fh:
         rows = {r["case"]: r for r in csv.DictReader(fh)}
-    assert set(rows) == {"caseA", "caseB"}
+    assert set(rows) == {"caseA", "caseB", "caseC"}
     assert rows["caseA"]["status"] == "ok" and 0 < float(rows["caseA"]["within_2_5mm_pct"]) < 100
-    assert rows["caseB"]["status"] == "error" and "--landmarks" in rows["caseB"]["error"]
+    assert rows["caseA"]["landmarks"] == "file"
+    # The same CT without a landmark file: the full automatic pipeline, its landmark caveats in the row.
+    assert rows["caseB"]["status"] == "ok" and rows["caseB"]["landmarks"] == "automatic"
+    assert 0 < float(rows["caseB"]["within_2_5mm_pct"]) < 100 and rows["caseB"]["undefined_landmarks"] == ""
+    assert rows["caseC"]["status"] == "error" and "caseC.mha" in rows["caseC"]["error"]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["cases"] == 2 and summary["ok"] == 1 and "2 worker" in summary["parallel"]
-    assert summary["within_2_5mm_pct"]["mean"] == pytest.approx(float(rows["caseA"]["within_2_5mm_pct"]), abs=1e-3)
-    assert (out / "caseA" / "report.html").is_file()
-    assert "1 of 2 cases ok" in capsys.readouterr().out
+    assert summary["cases"] == 3 and summary["ok"] == 2 and "2 worker" in summary["parallel"]
+    mean = (float(rows["caseA"]["within_2_5mm_pct"]) + float(rows["caseB"]["within_2_5mm_pct"])) / 2
+    assert summary["within_2_5mm_pct"]["mean"] == pytest.approx(mean, abs=1e-3)
+    assert (out / "caseA" / "report.html").is_file() and (out / "caseB" / "report.html").is_file()
+    assert (out / "caseB" / "skull_landmarks.mrk.json").is_file()
+    assert "2 of 3 cases ok" in capsys.readouterr().out
 
 
 def test_runs_on_a_dask_cluster(cases, tmp_path):

@@ -1,0 +1,231 @@
+"""Automatic skull landmarks: the registration pieces, accuracy on the sample, robustness, absent anatomy, CLI.
+
+Tolerances. The sample's reference landmarks were placed by explicit rules (``scripts/place_vhf_landmarks.py``); the
+reference skull's landmarks were mapped from them (``scripts/build_skull_atlas.py``), so on the sample itself the
+registration-only landmarks are in-sample: the issue's bar (mean <= 3 mm, none > 8 mm) is checked, and the
+robustness tests carry the weight. There the sample is rotated, resampled or re-calibrated, and the landmarks must
+move with it: mean <= 3 mm and every landmark within 8 mm, except that on a 2 mm grid a landmark may miss by more
+only if it says so (confidence < 0.3) -- thin bone (the edentulous alveolar ridge) fades at that voxel size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from facerecon.cli import main
+from facerecon.fitting.autolandmarks import DetectOptions, FieldOfView, detect_landmarks
+from facerecon.fitting.landmarks import read_markups, skull_landmark_ids
+from facerecon.fitting.register import (
+    Similarity,
+    nonrigid,
+    rotation_about,
+    similarity_icp,
+    subsample,
+    symmetry_plane,
+)
+from facerecon.fitting.skull_atlas import CRANIUM, load_atlas
+from facerecon.resources import resource_path
+from facerecon.volume.io import load_volume
+from facerecon.volume.surfaces import extract_surfaces
+
+SAMPLE = resource_path("samples", "vhf")
+
+
+@pytest.fixture(scope="module")
+def atlas():
+    return load_atlas()
+
+
+@pytest.fixture(scope="module")
+def cranium_points(atlas):
+    v, n = atlas.mesh.vertices, atlas.mesh.vertex_normals()
+    idx = subsample(v, 5.0)
+    keep = atlas.part[idx] == CRANIUM
+    return v[idx][keep], n[idx][keep]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Registration pieces on the reference skull itself (known answers)
+# ---------------------------------------------------------------------------------------------------------------
+def test_symmetry_plane_of_a_turned_skull(cranium_points):
+    pts, _ = cranium_points
+    R = rotation_about([0.2, 0.3, 1.0], 17.0)
+    moved = pts @ R.T + np.array([12.0, -30.0, 5.0])
+    plane = symmetry_plane(moved, guess_normal=(1.0, 0.0, 0.0))
+    expected = R @ np.array([1.0, 0.0, 0.0])
+    # The reference skull is symmetric to ~1-2 mm: its plane comes back within a degree.
+    assert np.degrees(np.arccos(abs(plane["normal"] @ expected))) < 1.0
+    assert plane["eigenvalue"] == pytest.approx(-1.0, abs=1e-6)
+
+
+def test_similarity_icp_recovers_a_known_pose(cranium_points):
+    pts, nrm = cranium_points
+    truth = Similarity(1.08, rotation_about([1.0, 0.2, 0.0], 12.0), np.array([5.0, -8.0, 20.0]))
+    dst, dst_n = truth.apply(pts), truth.apply_vectors(nrm)
+    S, info = similarity_icp(pts, nrm, dst, dst_n, init=Similarity(), max_dist=40.0, iterations=80)
+    err = np.linalg.norm(S.apply(pts) - dst, axis=1)
+    # Exact copies: the pose comes back to well under the 5 mm sample spacing.
+    assert err.max() < 0.5 and S.scale == pytest.approx(1.08, abs=0.005)
+
+
+def test_nonrigid_follows_a_smooth_bulge(cranium_points):
+    pts, nrm = cranium_points
+    centre = pts.mean(0) + np.array([0.0, -60.0, 20.0])  # the forehead
+    bulge = 6.0 * np.exp(-((pts - centre) ** 2).sum(1) / (2 * 30.0**2))
+    dst = pts + bulge[:, None] * nrm
+    moved, info = nonrigid(pts, nrm, dst, nrm)
+    # Before: up to 6 mm apart; after: the surfaces agree to a fraction of the sample spacing where it bulged.
+    near = bulge > 2.0
+    assert np.median(info["residual_mm"][near]) < 1.0
+    assert np.median(np.linalg.norm(moved - dst, axis=1)[near]) < 2.0
+
+
+def test_field_of_view():
+    fov = FieldOfView(np.diag([2.0, 2.0, 3.0, 1.0]), (50, 40, 30))
+    pts = np.array([[50.0, 40.0, 45.0], [2.0, 40.0, 45.0], [50.0, 40.0, 86.0]])
+    assert fov.inside(pts).tolist() == [True, False, False]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The sample: accuracy and robustness
+# ---------------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sample():
+    volume = load_volume(SAMPLE / "vhf_head_1mm.mha")
+    return volume, read_markups(SAMPLE / "skull_landmarks.mrk.json")
+
+
+def _errors(volume, reference, mapping=lambda p: p):
+    skull = extract_surfaces(volume).skull
+    det = detect_landmarks(skull, field_of_view=FieldOfView.of(volume))
+    errors = {}
+    for name in skull_landmark_ids():
+        assert name in det.landmarks, f"{name}: {det.reasons[name]}"
+        errors[name] = float(np.linalg.norm(det.landmarks[name] - mapping(reference[name][None])[0]))
+    return det, errors
+
+
+def _rotated(volume, R):
+    centre = volume.ijk_to_lps[:3, :3] @ ((np.array(volume.shape_ijk) - 1) / 2) + volume.ijk_to_lps[:3, 3]
+    turned = dataclasses.replace(volume, direction=R @ volume.direction, origin=R @ (volume.origin - centre) + centre)
+    return turned, lambda p: (p - centre) @ R.T + centre
+
+
+@pytest.fixture(scope="module")
+def on_sample(sample):
+    volume, reference = sample
+    return _errors(volume, reference)
+
+
+def test_accuracy_against_the_sample_reference(on_sample):
+    det, errors = on_sample
+    e = np.array(list(errors.values()))
+    assert e.mean() <= 3.0, errors
+    assert e.max() <= 8.0, {k: round(v, 1) for k, v in errors.items() if v > 8.0}
+    # Every landmark says how it was found; confidences are fractions.
+    assert all(det.reasons[n] for n in errors) and all(0.0 <= det.confidence[n] <= 1.0 for n in errors)
+    # The sample lies close to the Frankfort horizontal in the scanner (porions and orbitales within a few mm).
+    assert abs(det.orientation["pitch_deg"]) < 5 and abs(det.orientation["roll_deg"]) < 3
+
+
+def test_automatic_guides_on_the_sample(on_sample, sample):
+    det, _ = on_sample
+    _, reference = sample
+    guides = json.loads((SAMPLE / "guides.json").read_text())["points"]
+    # The aperture is measured on this skull; its width within 3 mm of the reference's (about 28 mm).
+    width = np.linalg.norm(det.guides["nasal_aperture_L"] - det.guides["nasal_aperture_R"])
+    ref_width = np.linalg.norm(np.subtract(guides["nasal_aperture_L"], guides["nasal_aperture_R"]))
+    assert abs(width - ref_width) < 3.0, (width, ref_width)
+    assert "measured" in det.guide_notes["nasal_aperture"] or "piriform" in det.guide_notes["nasal_aperture"]
+
+
+@pytest.mark.parametrize("turn", [("pitch +20", [1, 0, 0], 20.0), ("pitch -20", [1, 0, 0], -20.0),
+                                  ("yaw 15 + roll -15", None, None)], ids=lambda t: t[0])  # fmt: skip
+def test_landmarks_move_with_a_turned_head(sample, turn):
+    volume, reference = sample
+    label, axis, angle = turn
+    R = rotation_about(axis, angle) if axis else rotation_about([0, 0, 1], 15.0) @ rotation_about([0, 1, 0], -15.0)
+    turned, mapping = _rotated(volume, R)
+    det, errors = _errors(turned, reference, mapping)
+    e = np.array(list(errors.values()))
+    assert e.mean() <= 3.0 and e.max() <= 8.0, (label, {k: round(v, 1) for k, v in errors.items() if v > 5})
+    # The reported orientation is the turn: the head's superior axis is the turned scanner z within 3 degrees.
+    superior = np.array(det.orientation["rotation_scanner_to_head"])[2]
+    assert np.degrees(np.arccos(np.clip(superior @ (R @ [0.0, 0.0, 1.0]), -1, 1))) < 3.0
+
+
+def test_landmarks_survive_resampling_and_recalibration(sample):
+    volume, reference = sample
+    # 2 mm voxels, as a coarser scanner would give them (box-averaged, then resampled).
+    f = volume.spacing / 2.0
+    hu = ndimage.zoom(ndimage.uniform_filter(volume.hu.astype(np.float32), size=2), f[::-1], order=1)
+    n_old, n_new = np.array(volume.hu.shape[::-1]), np.array(hu.shape[::-1])
+    coarse = dataclasses.replace(volume, hu=hu, spacing=volume.spacing * (n_old - 1) / (n_new - 1))
+    det, errors = _errors(coarse, reference)
+    e = np.array(list(errors.values()))
+    assert e.mean() <= 3.0
+    assert all(errors[n] <= 8.0 or det.confidence[n] < 0.3 for n in errors), \
+        {n: (round(errors[n], 1), det.confidence[n]) for n in errors if errors[n] > 8.0}
+    # Air reading -500 instead of -1000 (soft tissue unchanged, the scale stretched alike): the same landmarks.
+    gain = (40.0 + 500.0) / (40.0 + 1000.0)
+    recal = volume.with_values((40.0 + (volume.hu.astype(np.float32) - 40.0) * gain).astype(np.float32))
+    _, errors = _errors(recal, reference)
+    assert np.mean(list(errors.values())) <= 3.0 and max(errors.values()) <= 8.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Absent anatomy and the command line
+# ---------------------------------------------------------------------------------------------------------------
+def test_a_scan_without_the_vault_leaves_its_landmarks_undefined(shared_data):
+    volume = load_volume(shared_data / "headsq-quarter" / "headsq_quarter_approxHU.mha")
+    skull = extract_surfaces(volume).skull
+    det = detect_landmarks(skull, field_of_view=FieldOfView.of(volume))
+    undefined = {n for n, s in zip(det.landmarks.names, det.landmarks.status, strict=True) if s == "undefined"}
+    # The scan stops just above the brows: the hairline point and the frontal bosses are cut off, never invented.
+    assert {"tr", "fe_L", "fe_R"} <= undefined
+    assert "field of view" in det.reasons["tr"]
+    # The face is there: the midline and the jaw are placed.
+    assert {"g", "a", "sd", "pog", "me", "go_L", "go_R", "zy_L", "zy_R"}.isdisjoint(undefined)
+
+
+def test_without_orientation_the_half_turns_are_tried(sample):
+    """A raw volume whose axes are unknown may be upside down: the detector then tries the half-turns."""
+    volume, reference = sample
+    flipped, mapping = _rotated(volume, rotation_about([0.0, 1.0, 0.0], 180.0))
+    skull = extract_surfaces(flipped).skull
+    det = detect_landmarks(skull, options=DetectOptions(axes_known=False))
+    e = [np.linalg.norm(det.landmarks[n] - mapping(reference[n][None])[0]) for n in ("g", "n", "pog", "me")]
+    assert max(e) < 8.0 and det.info["registration"]["start"]["axis_flips"] != [1.0, 1.0, 1.0]
+
+
+def test_landmarks_command(tmp_path, shared_data, capsys):
+    import jsonschema
+
+    ex = tmp_path / "extract"
+    assert main(["extract", str(shared_data / "headsq-quarter" / "headsq_quarter_approxHU.mha"), "--out", str(ex),
+                 "--no-preview"]) == 0  # fmt: skip
+    out = tmp_path / "lm"
+    assert main(["landmarks", str(ex), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "undefined (not in the scan): tr" in printed
+    schema = json.loads((shared_data / "formats" / "markups-schema-v1.0.3.json").read_text())
+    doc = json.loads((out / "skull_landmarks.mrk.json").read_text())
+    jsonschema.validate(doc, schema)
+    points = {p["label"]: p for p in doc["markups"][0]["controlPoints"]}
+    assert set(points) == set(skull_landmark_ids())
+    assert points["tr"]["positionStatus"] == "undefined" and points["g"]["positionStatus"] == "defined"
+    assert "confidence" in points["g"]["description"] and doc["markups"][0]["coordinateSystem"] == "LPS"
+    record = json.loads((out / "landmarks.json").read_text())
+    assert record["atlas"]["version"].startswith("skull-template") and len(record["input"]["sha256"]) == 64
+    assert set(record["landmarks"]) == set(skull_landmark_ids()) and "rotation_scanner_to_head" in record["orientation"]
+    assert (out / "landmarks.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # A folder that is neither a CT nor an extract folder: one line, nothing written.
+    bad = tmp_path / "empty"
+    bad.mkdir()
+    assert main(["landmarks", str(bad), "--out", str(tmp_path / "nothing")]) == 2
+    assert not (tmp_path / "nothing").exists()
