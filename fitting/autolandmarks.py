@@ -388,8 +388,9 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     """Place the catalogue's 38 skull landmarks on `skull` (LPS mm) with confidences and reasons.
 
     `field_of_view` (the CT's grid, :meth:`FieldOfView.of`) lets the detector tell anatomy that is missing from
-    anatomy that is cut off by the scanned box: a landmark whose surroundings (its 15 mm on the reference, as registered) lie more than
-    a quarter outside the box, or which itself lies within two voxels of its faces, is undefined.
+    anatomy that is cut off by the scanned box: a landmark whose surroundings (its 15 mm on the reference, as
+    registered) lie more than a quarter outside the box, or which itself lies within two voxels of its faces, is
+    undefined.
     """
     t0 = time.perf_counter()
     atlas = atlas or load_atlas()
