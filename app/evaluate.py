@@ -87,7 +87,8 @@ def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress 
         "inputs": {"reconstruction": sha256_file(folder / "reconstruction.ply"),
                    "truth": hash_input(truth_path), "reconstruction_record": sha256_file(record_path)},  # fmt: skip
         "thresholds": surfaces.thresholds.as_dict(),
-        "distance_method": "exact point-to-triangle (libigl AABB); sign from the closest triangles' normals",
+        "distance_method": ("exact point-to-triangle (closest triangle from an FCPW BVH, distance in float64); sign "
+                            "from the closest triangles' normals"),
         "timings_s": {"total": round(time.perf_counter() - t0, 3)},
         "environment": environment(),
     }

@@ -1,4 +1,4 @@
-"""Mesh queries used by the fitting: ray casting (Embree), exact closest points (libigl), smoothed normals.
+"""Mesh queries used by the fitting: ray casting (Embree), exact closest points (FCPW + float64), smoothed normals.
 
 All inputs and outputs are in LPS mm. Embree works in float32, so meshes are shifted to their own centroid first
 (CT coordinates reach ~2000 mm, where float32 keeps only ~1e-4 mm).
@@ -134,25 +134,38 @@ def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nda
 
 
 class ClosestPoint:
-    """Exact closest points on a triangle mesh (libigl's AABB tree, built once), with a robust inside/outside sign."""
+    """Exact closest points on a triangle mesh, with a robust inside/outside sign.
+
+    The closest triangle of each point comes from FCPW's vectorised bounding-volume hierarchy (Sawhney 2021, built
+    once, float32 about the mesh's centre); the closest point on that triangle and its distance are then computed in
+    float64 (:func:`_closest_on_triangles`), so the figures are exact point-to-triangle distances. A float32 near-tie
+    between two triangles (distances equal to ~1e-4 mm) can pick the other one, which changes the distance by less
+    than that.
+    """
 
     def __init__(self, mesh: Mesh):
-        import igl
+        import fcpw
 
         self.mesh = mesh
         self.shift = mesh.vertices.mean(0) if len(mesh.vertices) else np.zeros(3)
-        self._v = np.ascontiguousarray(mesh.vertices - self.shift)
-        self._f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-        self._tree = igl.AABB()
-        self._tree.init(self._v, self._f)
-        self.normals = mesh.face_normals()
+        self._scene = fcpw.scene_3D()
+        self._scene.set_object_count(1)
+        self._scene.set_object_vertices(np.asfortranarray((mesh.vertices - self.shift).astype(np.float32)), 0)
+        self._scene.set_object_triangles(np.asfortranarray(mesh.faces.astype(np.int32)), 0)
+        self._scene.build(fcpw.aggregate_type.bvh_surface_area, True)
+        self._fcpw = fcpw
         self._vertex_normals: np.ndarray | None = None
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distances (N,), closest points (N, 3) and triangle ids (N,) for (N, 3) `points` (mm)."""
-        p = np.ascontiguousarray(np.atleast_2d(np.asarray(points, float)) - self.shift)
-        sq, tri, closest = self._tree.squared_distance(self._v, self._f, p)
-        return np.sqrt(np.maximum(sq, 0.0)), closest + self.shift, tri.astype(np.int64)
+        points = np.atleast_2d(np.asarray(points, float))
+        q = np.asfortranarray((points - self.shift).astype(np.float32))
+        hits = self._fcpw.interaction_3D_list()
+        self._scene.find_closest_points(q, np.full(len(q), np.inf, np.float32), hits)
+        tri = np.fromiter((h.primitive_index for h in hits), np.int64, len(q))
+        corners = self.mesh.vertices[self.mesh.faces[tri]]
+        closest = _closest_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
+        return np.linalg.norm(points - closest, axis=1), closest, tri
 
     def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances (positive outside, along the outward normals), closest points and triangles.
@@ -163,8 +176,10 @@ class ClosestPoint:
         points = np.atleast_2d(np.asarray(points, float))
         dist, closest, tri = self.query(points)
         offset = points - closest
-        sign = np.sign(np.einsum("ij,ij->i", offset, self.normals[tri]))
-        cos = np.abs(np.einsum("ij,ij->i", _unit(offset), self.normals[tri]))
+        corners = self.mesh.vertices[self.mesh.faces[tri]]
+        normals = _unit(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))  # the hit faces only
+        sign = np.sign(np.einsum("ij,ij->i", offset, normals))
+        cos = np.abs(np.einsum("ij,ij->i", _unit(offset), normals))
         ambiguous = np.flatnonzero((cos < 0.3) & (dist > 1e-9))
         if ambiguous.size:
             # Near an edge or a vertex the face normal can point either way; use the vertex normals interpolated

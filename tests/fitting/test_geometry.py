@@ -43,7 +43,10 @@ def test_closest_point_is_exact_and_signed(skin, small_phantom):
     v, f = skin.vertices, skin.faces
     for k, p in enumerate(points):
         ref = _closest_on_triangles(np.repeat(p[None], len(f), 0), v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
-        assert abs(signed[k]) == pytest.approx(np.linalg.norm(ref - p, axis=1).min(), abs=1e-9)
+        # The distance to the chosen triangle is computed in float64; the choice itself is made in float32 about
+        # the mesh centre, so between two triangles whose distances differ by less than ~1e-5 mm either may win.
+        assert abs(signed[k]) == pytest.approx(np.linalg.norm(ref - p, axis=1).min(), abs=1e-5)
+        assert np.linalg.norm(closest[k] - p) == pytest.approx(abs(signed[k]), abs=1e-12)
     # Outside the skin (along the outward normal) is positive; the analytic ellipsoid agrees on the sign.
     truth = np.sign(small_phantom.skin.distance(points))
     clear = np.abs(offsets) > 0.5
