@@ -9,7 +9,7 @@ from pathlib import Path
 
 from facerecon import __version__
 
-#: Landmarks the demo leaves out on the bundled sample (estimated on its edentulous jaws; see docs/samples).
+#: Landmarks the demo leaves out on the bundled sample (tooth-borne, and its jaws are edentulous; see docs/samples).
 DEMO_EXCLUDE = "spm2,sbm2,ol"
 
 
@@ -262,13 +262,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     rc = _cmd_extract(build_parser().parse_args(["extract", str(sample), "--out", str(args.out / "extract")]), keep)
     if rc:
         return rc
-    print("step 2/3: reconstruct the face from the sample's skull landmarks, Rhine & Moore F normal")
-    print(f"  leaving out {DEMO_EXCLUDE}: this cadaver has no upper teeth and no molars, so these landmarks are "
-          "estimates (docs/samples/README.md); the paper left out spm2 and sbm2 too")  # fmt: skip
+    print("step 2/3: place the skull landmarks automatically and reconstruct the face, Rhine & Moore F normal")
+    print(f"  leaving out {DEMO_EXCLUDE}: this cadaver has no upper teeth and no molars, so the tissue depths at "
+          "these tooth-borne landmarks mean little here (docs/samples/README.md); the paper left out spm2 and sbm2 "
+          "too")  # fmt: skip
     rc = _cmd_reconstruct(build_parser().parse_args([
         "reconstruct", str(sample), "--out", str(args.out / "reconstruct"), "--sex", "F", "--exclude", DEMO_EXCLUDE,
-        "--landmarks", str(resource_path("samples", "vhf", "skull_landmarks.mrk.json")),
-        "--guides", str(resource_path("samples", "vhf", "guides.json")),
     ]), prepared=keep["prepared"])  # fmt: skip
     if rc:
         return rc

@@ -251,7 +251,15 @@ def _provenance_table(metrics: dict, record: dict) -> str:
     def hashed(path: Any, sha: Any) -> str:
         return f"{_e(path)}<br><code>{_e(sha)}</code>"
 
+    src = record.get("landmarks_file") or {}
+    if src.get("automatic"):
+        low = ", ".join(src.get("low_confidence", [])) or "none"
+        landmarks = (f"automatic ({_e(src.get('atlas', {}).get('version', '–'))} reference skull); undefined: "
+                     f"{_e(', '.join(src.get('undefined', [])) or 'none')}; confidence &lt; 0.3: {_e(low)}")
+    else:
+        landmarks = hashed(src.get("path", "–"), src.get("sha256", "–"))
     rows = [("CT input (reconstruction)", hashed(inp.get("path", "–"), inp.get("sha256", "–"))),
+            ("skull landmarks", landmarks),
             ("true skin from", hashed(truth.get("path", "–"), truth.get("sha256", "–"))),
             ("reconstruction.ply sha256", f"<code>{_e(inputs.get('reconstruction', '–'))}</code>"),
             ("reconstruction.json sha256", f"<code>{_e(inputs.get('reconstruction_record', '–'))}</code>"),

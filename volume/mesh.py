@@ -52,9 +52,9 @@ class Mesh:
     def vertex_normals(self) -> np.ndarray:
         """(V, 3) unit vertex normals: area-weighted mean of the adjacent face normals."""
         fn = self.face_normals(unit=False)
-        vn = np.zeros_like(self.vertices)
-        for c in range(3):
-            np.add.at(vn, self.faces[:, c], fn)
+        idx = self.faces.ravel()
+        n = len(self.vertices)
+        vn = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=n) for k in range(3)], axis=1)
         return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
     def vertex_areas(self) -> np.ndarray:

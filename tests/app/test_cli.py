@@ -187,9 +187,12 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     assert all(199_000 <= record[s]["triangles"] <= 200_000 for s in ("skin", "skull"))
     assert -550 < record["thresholds"]["skin_hu"] < -350 and 300 < record["thresholds"]["bone_hu"] < 500
     recon = json.loads((tmp_path / "demo" / "reconstruct" / "reconstruction.json").read_text())
-    assert recon["landmarks_file"]["path"].endswith("skull_landmarks.mrk.json")
+    # No clicks: the landmarks were placed automatically, and the record carries their confidences.
+    assert recon["landmarks_file"]["automatic"] is True and len(recon["landmarks_file"]["confidence"]) == 38
     assert "versus the true skin" in proc.stdout and "% within 2.5 mm" in proc.stdout
-    assert (tmp_path / "demo" / "reconstruct" / "report.html").is_file()
+    assert "automatic landmarks" in proc.stdout
+    for name in ("report.html", "landmarks.png", "guides.json", "skull_landmarks.mrk.json"):
+        assert (tmp_path / "demo" / "reconstruct" / name).is_file(), name
 
 
 def test_preview_records_its_provenance(tmp_path, phantom_mha):
