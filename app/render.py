@@ -181,8 +181,8 @@ def render_landmarks(
                 else {"color": BONE_RGB}
             plotter.add_mesh(skull_pv, smooth_shading=True, specular=0.2, **kw)
             if len(pts):
-                # Only the landmarks on the camera's side are labelled (the others would be hidden by bone).
-                facing = (pts - centre) @ np.asarray(camera[0], float) > (-25.0 if view == "front" else 0.0)
+                # Only the landmarks on the camera's side (and the midline) are labelled; the others hide behind bone.
+                facing = (pts - centre) @ np.asarray(camera[0], float) > (-25.0 if view == "front" else -5.0)
                 cloud = pv.PolyData(pts[facing])
                 if conf is not None:
                     cloud.point_data["confidence"] = conf[facing]
