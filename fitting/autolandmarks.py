@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 
 from facerecon.fitting.frame import HeadFrame
 from facerecon.fitting.geometry import ClosestPoint, RayCaster
-from facerecon.fitting.landmarks import LandmarkSet, skull_landmark_ids
+from facerecon.fitting.landmarks import LandmarkError, LandmarkSet, skull_landmark_ids
 from facerecon.fitting.register import (
     Similarity,
     nonrigid,
@@ -123,17 +123,13 @@ class Registration:
         return (q - T.translation) @ T.rotation / T.scale
 
 
-def _overlap(S: Similarity, pts, nrm, tree: cKDTree, tn: np.ndarray, tol: float = 3.0, groups=None) -> float:
-    """Fraction of `pts` (moved by `S`) with a target point within `tol` whose normal agrees; with `groups` (a label
-    per point) the mean of the per-group fractions, so that a small region (the face) counts as much as a big one
-    (the vault, whose ovoid shape alone leaves the head's pitch ambiguous)."""
+def _overlap(S: Similarity, pts, nrm, tree: cKDTree, tn: np.ndarray, tol: float = 3.0) -> float:
+    """Fraction of `pts` (moved by `S`) with a target point within `tol` mm whose normal agrees."""
     d, i = tree.query(S.apply(pts), distance_upper_bound=tol)
     ok = np.isfinite(d)
     i = np.where(ok, i, 0)
     ok &= np.einsum("ij,ij->i", S.apply_vectors(nrm), tn[i]) > 0.5
-    if groups is None:
-        return float(ok.mean())
-    return float(np.mean([ok[groups == g].mean() for g in np.unique(groups)]))
+    return float(ok.mean())
 
 
 def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -154,7 +150,8 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     it = subsample(skull.vertices, options.target_spacing_mm)
     T, Tn = skull.vertices[it], skull.vertex_normals()[it]
     if len(T) < 200:
-        raise ValueError(f"the skull surface is too small to register ({len(T)} sample points)")
+        raise LandmarkError(f"automatic landmarks: the skull surface is too small to register ({len(T)} sample "
+                            f"points {options.target_spacing_mm:g} mm apart; is the bone threshold right?)")
     tree = cKDTree(T)
     C, Cn = A[Ap == CRANIUM], An[Ap == CRANIUM]
     # Cranial regions for scoring the starts (in the reference's own axes, LPS: -y is anterior).

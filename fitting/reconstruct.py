@@ -187,7 +187,11 @@ def reconstruct(
         if i in excluded:
             continue
         if i not in landmarks:
-            notes.append(f"{i}: {'undefined' if i in landmarks.names else 'absent'} in the landmark file; not used")
+            if i in landmarks.names and landmarks.info.get("automatic"):
+                why = landmarks.descriptions[landmarks.names.index(i)]
+                notes.append(f"{i}: undefined by the automatic landmarks ({why}); not used")
+            else:
+                notes.append(f"{i}: {'undefined' if i in landmarks.names else 'absent'} in the landmark file; not used")
             continue
         ids.append(i)
     unknown_dirs = [k for k in options.direction_overrides if k not in ids]
