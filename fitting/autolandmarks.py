@@ -70,6 +70,7 @@ class DetectOptions:
     jaw_angles_deg: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0)  # starting jaw openings
     rules: bool = True
     axes_known: bool = True  # the volume's patient axes are trustworthy (false for raw volumes without orientation)
+    min_orientation_margin: float = 0.1  # without axes, a half-turn winning by less than this is "ambiguous"
 
 
 @dataclass(frozen=True)
@@ -166,8 +167,7 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     # Starting poses. The CT skull's own symmetry plane fixes left-right (so the head may be turned or tilted
     # sideways); the reference's left axis is turned onto its normal and the head pitched about it. DICOM and
     # oriented volumes give patient (LPS) axes, so only pitches are tried; a volume without orientation
-    # (`axes_known` false) may be upside down or back to front: the three half-turns are tried too unless the
-    # scanner's axes already fit well.
+    # (`axes_known` false) may be upside down or back to front: the three half-turns are tried too.
     sub = slice(None, None, 3)
     coarse = cKDTree(T[sub])
     sym = symmetry_plane(T[sub], guess_normal=(1.0, 0.0, 0.0), iterations=100)
@@ -176,27 +176,36 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     along = T @ n_t
     scale0 = float((np.percentile(along, 99) - np.percentile(along, 1)) /
                    (np.percentile(C[:, 0], 99) - np.percentile(C[:, 0], 1)))  # fmt: skip
-    starts = []
     turns = [np.eye(3)]
     if not options.axes_known:
         turns += [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    starts, families = [], []
     for flips in turns:
+        mine = []
         for pitch in options.pitches_deg:
             R = rotation_about(n_t, pitch) @ R0 @ flips
             init = Similarity(scale0, R, np.median(T, 0) - scale0 * R @ np.median(C, 0))
             S, _ = similarity_icp(C[sub], Cn[sub], T[sub], Tn[sub], init=init, dst_tree=coarse, max_dist=40.0,
                                   iterations=15, trim_pct=70.0, weights=weights[sub])  # fmt: skip
-            starts.append((_overlap(S, C[face], Cn[face], tree, Tn), S, pitch, flips.diagonal().tolist()))
-        if max(s[0] for s in starts) >= 0.3:
-            break
-    starts.sort(key=lambda s: -s[0])
-    # The two best starts are refined; the better after refinement wins.
-    refined = []
-    for _, S0, pitch, flips in [s for s in starts[:2] if s[0] >= starts[0][0] - 0.05]:
-        S, icp = similarity_icp(C, Cn, T, Tn, init=S0, dst_tree=tree, max_dist=10.0, iterations=30, weights=weights)
-        refined.append((_overlap(S, C[face], Cn[face], tree, Tn), S, icp, pitch, flips))
-    refined.sort(key=lambda r: -r[0])
-    _, S, icp, _, _ = refined[0]
+            mine.append((_overlap(S, C[face], Cn[face], tree, Tn), S, pitch, flips.diagonal().tolist()))
+        starts += mine
+        # Within one orientation the pitch goes by the face: the two best starts are refined, the better wins.
+        mine.sort(key=lambda s: -s[0])
+        refined = []
+        for _, S0, pitch, flip in [m for m in mine[:2] if m[0] >= mine[0][0] - 0.05]:
+            S, icp = similarity_icp(C, Cn, T, Tn, init=S0, dst_tree=tree, max_dist=10.0, iterations=30,
+                                    weights=weights)  # fmt: skip
+            refined.append((_overlap(S, C[face], Cn[face], tree, Tn), S, icp, pitch, flip))
+        refined.sort(key=lambda r: -r[0])
+        f_over, S, icp, pitch, flip = refined[0]
+        # Between orientations (half-turns) the whole fit counts: face, the rest of the cranium, and the share of
+        # the CT skull the reference covers (on the sample a wrong half-turn loses on all three).
+        covered = float((cKDTree(S.apply(C)).query(T, distance_upper_bound=3.0)[0] < 3.0).mean())
+        score = f_over + _overlap(S, C[~face], Cn[~face], tree, Tn) + covered
+        families.append((score, S, icp, pitch, flip, f_over))
+    families.sort(key=lambda f: -f[0])
+    _, S, icp, pitch, flip, f_over = families[0]
+    margin = (families[0][0] - families[1][0]) / families[0][0] if len(families) > 1 else None
     cran_overlap = _overlap(S, C, Cn, tree, Tn)
     # Mandible: rigid, about the reference's condyle axis, from a few openings.
     M, Mn = A[Ap == MANDIBLE], An[Ap == MANDIBLE]
@@ -219,9 +228,9 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     jaw_rot = J.rotation @ S.rotation.T
     info = {
         "samples": {"reference": int(len(A)), "skull": int(len(T))},
-        "start": {"face_overlap_3mm": round(refined[0][0], 3), "pitch_deg": refined[0][3],
-                  "axis_flips": refined[0][4], "tried": len(starts),
-                  "scores": [[s[2], s[3], round(s[0], 3)] for s in starts]},  # fmt: skip
+        "start": {"face_overlap_3mm": round(f_over, 3), "pitch_deg": pitch, "axis_flips": flip,
+                  "tried": len(starts), "scores": [[s[2], s[3], round(s[0], 3)] for s in starts],
+                  "orientation_margin": None if margin is None else round(margin, 3)},  # fmt: skip
         "cranium": {"scale": round(S.scale, 4), "overlap_3mm": round(cran_overlap, 3),
                     "residual_mm": round(icp["residual_mm"], 2)},  # fmt: skip
         "mandible": {"overlap_3mm": round(jaws[0][0], 3), "start_opening_deg": jaws[0][2],
@@ -433,6 +442,14 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
         why[name] = (f"reference skull registration ({label}): {100 * coverage:.0f} % of the surface within "
                      f"{options.support_radius_mm:.0f} mm partnered, median residual {res:.1f} mm, "
                      f"snapped {snap:.1f} mm")
+    margin = reg.info["start"]["orientation_margin"]
+    ambiguous = margin is not None and margin < options.min_orientation_margin
+    if ambiguous:
+        for name in conf:
+            if status[name] == "defined":
+                conf[name] = round(0.5 * conf[name], 2)
+                why[name] += (f"; the scan has no orientation and the best half-turn fits only {100 * margin:.0f} % "
+                              "better than the next: check the axes")
     # Orientation: symmetry plane of the cranium points that found a partner, Frankfort through po and or.
     t = time.perf_counter()
     cran = (reg.parts == CRANIUM) & paired
@@ -466,6 +483,9 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
             "normal_lps": mplane["normal"].round(5).tolist(), "d_mm": round(mplane["d"], 2),
             "offset_from_cranial_plane_mm": round(float(origin @ mplane["normal"] - mplane["d"]), 2)},
         "anterior_from": fh_source,
+        "axes": ("from the file (patient axes)" if margin is None else
+                 f"unknown in the file: half-turn {reg.info['start']['axis_flips']} chosen, margin "
+                 f"{100 * margin:.0f} %" + (" (ambiguous: confidences halved)" if ambiguous else "")),
         "jaw_rotation_vs_cranium_deg": reg.info["mandible"]["rotation_vs_cranium_deg"],
     }  # fmt: skip
     t_orient = time.perf_counter() - t

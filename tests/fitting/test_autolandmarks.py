@@ -201,6 +201,8 @@ def test_without_orientation_the_half_turns_are_tried(sample):
     det = detect_landmarks(skull, options=DetectOptions(axes_known=False))
     e = [np.linalg.norm(det.landmarks[n] - mapping(reference[n][None])[0]) for n in ("g", "n", "pog", "me")]
     assert max(e) < 8.0 and det.info["registration"]["start"]["axis_flips"] != [1.0, 1.0, 1.0]
+    # On a whole 1 mm skull the right half-turn wins clearly, so the confidences are not marked down.
+    assert "unknown in the file" in det.orientation["axes"] and "ambiguous" not in det.orientation["axes"]
 
 
 def test_landmarks_command(tmp_path, shared_data, capsys):
