@@ -160,14 +160,16 @@ class ClosestPoint:
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distances (N,), closest points (N, 3) and triangle ids (N,) for (N, 3) `points` (mm)."""
-        points = np.atleast_2d(np.asarray(points, float))
+        return self._query(np.atleast_2d(np.asarray(points, float)))[:3]
+
+    def _query(self, points: np.ndarray):
         q = np.asfortranarray((points - self.shift).astype(np.float32))
         hits = self._fcpw.interaction_3D_list()
         self._scene.find_closest_points(q, np.full(len(q), np.inf, np.float32), hits)
         tri = np.fromiter((h.primitive_index for h in hits), np.int64, len(q))
         corners = self.mesh.vertices[self.mesh.faces[tri]]
         closest = _closest_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
-        return np.linalg.norm(points - closest, axis=1), closest, tri
+        return np.linalg.norm(points - closest, axis=1), closest, tri, corners
 
     def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances (positive outside, along the outward normals), closest points and triangles.
@@ -176,12 +178,12 @@ class ClosestPoint:
         (a pseudo-normal), so such points are classified consistently.
         """
         points = np.atleast_2d(np.asarray(points, float))
-        dist, closest, tri = self.query(points)
+        dist, closest, tri, corners = self._query(points)
         offset = points - closest
-        corners = self.mesh.vertices[self.mesh.faces[tri]]
-        normals = _unit(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))  # the hit faces only
-        sign = np.sign(np.einsum("ij,ij->i", offset, normals))
-        cos = np.abs(np.einsum("ij,ij->i", _unit(offset), normals))
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # the hit faces only
+        along = np.einsum("ij,ij->i", offset, normals)
+        sign = np.sign(along)
+        cos = np.abs(along) / np.maximum(dist * np.linalg.norm(normals, axis=1), 1e-300)
         ambiguous = np.flatnonzero((cos < 0.3) & (dist > 1e-9))
         if ambiguous.size:
             # Near an edge or a vertex the face normal can point either way; use the vertex normals interpolated
@@ -189,8 +191,8 @@ class ClosestPoint:
             if self._vertex_normals is None:
                 self._vertex_normals = self.mesh.vertex_normals()
             f = self.mesh.faces[tri[ambiguous]]
-            v = self.mesh.vertices
-            bary = _barycentric(closest[ambiguous], v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+            c = corners[ambiguous]
+            bary = _barycentric(closest[ambiguous], c[:, 0], c[:, 1], c[:, 2])
             n = np.einsum("ij,ijk->ik", bary, self._vertex_normals[f])
             s = np.sign(np.einsum("ij,ij->i", offset[ambiguous], n))
             sign[ambiguous] = np.where(s != 0, s, sign[ambiguous])
