@@ -141,7 +141,7 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
         return _vtk_implicit_distance(skin, recon.vertices), _vtk_implicit_distance(recon, skin.vertices)
 
     seconds["distance_exact"], ours = _median_time(ours_both, repeat)
-    seconds["distance_vtk_implicit"], theirs = _median_time(vtk_both, 1)
+    seconds["distance_vtk_implicit"], theirs = _median_time(vtk_both, repeat)  # timed as ours: median of `repeat`
     ratios["distance_vs_vtk"] = seconds["distance_vtk_implicit"] / seconds["distance_exact"]
     agreement = max(float(np.percentile(np.abs(np.abs(a) - np.abs(b)), 99)) for a, b in zip(ours, theirs, strict=True))
     points = np.vstack([recon.vertices, skin.vertices])
