@@ -190,7 +190,8 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
              for n in reference.names if n in det.landmarks}  # fmt: skip
         v = np.array(list(e.values()))
         worst = sorted(e, key=e.get)[-3:][::-1]
-        return {"mean_mm": round(float(v.mean()), 2), "max_mm": round(float(v.max()), 2),
+        return {"mean_mm": round(float(v.mean()), 2) if len(v) else None,
+                "max_mm": round(float(v.max()), 2) if len(v) else None,
                 "worst": {n: [round(e[n], 2), det.confidence[n]] for n in worst},
                 "undefined": [n for n in reference.names if n not in det.landmarks]}  # fmt: skip
 
@@ -327,8 +328,8 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         ("distance_vs_vtk >= 3", ratios["distance_vs_vtk"] >= TARGETS["distance_vs_vtk_min"]),
         ("landmarks_after_extract <= 5 s",
          seconds["landmarks_after_extract"] <= TARGETS["landmarks_after_extract_s_max"]),
-        ("landmarks mean <= 3 mm, max <= 8 mm",
-         lm_info["sample"]["mean_mm"] <= 3.0 and lm_info["sample"]["max_mm"] <= 8.0),
+        ("landmarks mean <= 3 mm, max <= 8 mm", lm_info["sample"]["max_mm"] is not None
+         and lm_info["sample"]["mean_mm"] <= 3.0 and lm_info["sample"]["max_mm"] <= 8.0),
     ]  # fmt: skip
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
     v = rec_info["versus_true_skin"]

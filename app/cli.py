@@ -291,6 +291,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from facerecon.fitting.hints import GuideError
     from facerecon.fitting.landmarks import LandmarkError
     from facerecon.fitting.reconstruct import ReconstructionError
+    from facerecon.fitting.skull_atlas import AtlasError
     from facerecon.fitting.tables import TableError
     from facerecon.fitting.warp import WarpError
 
@@ -298,7 +299,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "evaluate": _cmd_evaluate,
                 "validate": _cmd_validate, "demo": _cmd_demo, "bench": _cmd_bench}  # fmt: skip
     user_errors = (VolumeError, SurfaceError, CliError, LandmarkError, TableError, WarpError, ReconstructionError,
-                   GuideError)  # fmt: skip
+                   GuideError, AtlasError)  # fmt: skip
     try:
         return handlers[args.command](args)
     except user_errors as exc:

@@ -87,12 +87,12 @@ def _from_extract_folder(folder: Path):
         skull = read_ply(folder / "skull.ply")
         vol = record["volume"]
         fov = FieldOfView(np.asarray(vol["ijk_to_lps"], float), tuple(vol["shape_ijk"]))
-    except (OSError, KeyError, ValueError) as exc:
+        source = {**record["input"], "extract_folder": str(folder.resolve()),
+                  "skull.ply_sha256": sha256_file(folder / "skull.ply")}  # fmt: skip
+    except (OSError, KeyError, TypeError, ValueError) as exc:
         raise VolumeError(folder, f"not a usable `facerecon extract` folder (needs extract.json and skull.ply): "
                                   f"{exc}") from None  # fmt: skip
     axes_known = bool(vol.get("meta", {}).get("orientation_known", True))
-    source = {**record["input"], "extract_folder": str(folder.resolve()),
-              "skull.ply_sha256": sha256_file(folder / "skull.ply")}  # fmt: skip
     return skull, fov, axes_known, source
 
 

@@ -162,7 +162,7 @@ def render_landmarks(
             skull_pv.point_data["part"] = scalars
         defined = [i for i, s in enumerate(landmarks.status) if s != "undefined"]
         missing = [landmarks.names[i] for i, s in enumerate(landmarks.status) if s == "undefined"]
-        pts = landmarks.points_lps[defined]
+        pts = landmarks.points_lps[defined].reshape(-1, 3)
         labels = [landmarks.names[i] for i in defined]
         conf = np.array([confidence.get(n, 1.0) for n in labels]) if confidence else None
         lo, hi = skull.vertices.min(0), skull.vertices.max(0)
@@ -180,9 +180,9 @@ def render_landmarks(
             kw = {"scalars": "part", "cmap": ["#f2ebd1", "#d9c48c"], "show_scalar_bar": False} if scalars is not None \
                 else {"color": BONE_RGB}
             plotter.add_mesh(skull_pv, smooth_shading=True, specular=0.2, **kw)
-            if len(pts):
-                # Only the landmarks on the camera's side (and the midline) are labelled; the others hide behind bone.
-                facing = (pts - centre) @ np.asarray(camera[0], float) > (-25.0 if view == "front" else -5.0)
+            # Only the landmarks on the camera's side (and the midline) are labelled; the others hide behind bone.
+            facing = (pts - centre) @ np.asarray(camera[0], float) > (-25.0 if view == "front" else -5.0)
+            if facing.any():
                 cloud = pv.PolyData(pts[facing])
                 if conf is not None:
                     cloud.point_data["confidence"] = conf[facing]

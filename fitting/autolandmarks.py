@@ -4,8 +4,9 @@ Method
 ------
 1. **Registration** of the landmarked reference skull (:mod:`facerecon.fitting.skull_atlas`) onto the CT's skull
    surface, articulated: the cranium by a similarity (scale, rotation, translation; trimmed two-way ICP from a few
-   starting poses), the mandible by its own rigid motion about the jaw hinge (the mouth may be open), then a smooth
-   non-rigid field per part (:func:`facerecon.fitting.register.nonrigid`). Correspondences are trimmed and must agree
+   starting poses), the mandible by its own rigid motion at the cranium's scale, started from a few openings about
+   the jaw hinge (the mouth may be open), then a smooth non-rigid field per part
+   (:func:`facerecon.fitting.register.nonrigid`). Correspondences are trimmed and must agree
    in normal direction, so extra bone (cervical spine, wires that survived extraction) and missing bone (a scan that
    stops above the vertex, lost teeth) do not drag the fit.
 2. **Transfer**: every reference landmark is carried by its part's motion and field and snapped to the closest point
@@ -15,11 +16,14 @@ Method
    through the transferred porions and the orbitales; reported as the rotation from the scanner axes to the head
    axes.
 4. **Rules** that the catalogue definitions make geometric are then applied in that frame to the skull surface itself:
-   glabella, pogonion (most anterior on the midline), menton (lowest), nasion, A point and supramentale (deepest point
-   of the midline concavity between their neighbours), zygion, gonion and mastoid (most lateral in a window).
+   glabella and pogonion (most anterior on the midline profile), menton (lowest), nasion and supramentale (deepest
+   point of the midline profile between their neighbours), zygion (most lateral on the arch). The other landmarks
+   keep the registration's point.
 5. **Confidence** per landmark from how well the reference surface around it found a partner (coverage within 15 mm
    and the residual there), how far it had to be snapped, and for rule landmarks whether the extreme lies inside its
-   search window. A landmark whose surroundings found no partner is **undefined**: the anatomy is not in the scan.
+   search window. A landmark whose surroundings found no partner, or lie outside the scanned box, is **undefined**:
+   the anatomy is not in the scan. So is every mandible landmark when the reference mandible finds no bone of its
+   own (no mandible in the scan); a skull that the reference does not fit at all is an error.
 
 Every landmark carries a one-line reason (the rule used, or the registration figures).
 """
@@ -71,6 +75,9 @@ class DetectOptions:
     rules: bool = True
     axes_known: bool = True  # the volume's patient axes are trustworthy (false for raw volumes without orientation)
     min_orientation_margin: float = 0.1  # without axes, a half-turn winning by less than this is "ambiguous"
+    scale_range: tuple[float, float] = (0.7, 1.4)  # plausible size of the CT skull against the reference (adults)
+    own_partner_mm: float = 3.0  # a sample this close to the other part's fitted surface has no bone of its own
+    min_part_support: float = 0.3  # below this share of samples with bone of their own, a part is absent
 
 
 @dataclass(frozen=True)
@@ -215,11 +222,13 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     for angle in options.jaw_angles_deg:
         Rj = rotation_about(axis, -angle)
         J0 = Similarity(1.0, Rj, hinge - Rj @ hinge).then(S)
+        # The mandible keeps the cranium's scale: one skull, one size.
         J, _ = similarity_icp(M, Mn, T[sub], Tn[sub], init=J0, dst_tree=coarse, max_dist=15.0, iterations=15,
-                              scale=False)  # fmt: skip
+                              scale=S.scale)  # fmt: skip
         jaws.append((_overlap(J, M, Mn, tree, Tn), J, angle))
     jaws.sort(key=lambda j: -j[0])
-    J, _ = similarity_icp(M, Mn, T, Tn, init=jaws[0][1], dst_tree=tree, max_dist=8.0, iterations=15, scale=False)
+    J, _ = similarity_icp(M, Mn, T, Tn, init=jaws[0][1], dst_tree=tree, max_dist=8.0, iterations=15, scale=S.scale)
+    jaw_overlap = _overlap(J, M, Mn, tree, Tn)
     rigid_points = np.where((Ap == MANDIBLE)[:, None], J.apply(A), S.apply(A))
     rigid_normals = np.where((Ap == MANDIBLE)[:, None], J.apply_vectors(An), S.apply_vectors(An))
     t_rigid = time.perf_counter() - t0
@@ -232,12 +241,13 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
                   "tried": len(starts), "scores": [[s[2], s[3], round(s[0], 3)] for s in starts],
                   "orientation_margin": None if margin is None else round(margin, 3)},  # fmt: skip
         "cranium": {"scale": round(S.scale, 4), "overlap_3mm": round(cran_overlap, 3),
-                    "residual_mm": round(icp["residual_mm"], 2)},  # fmt: skip
-        "mandible": {"overlap_3mm": round(jaws[0][0], 3), "start_opening_deg": jaws[0][2],
+                    "residual_mm": None if icp["residual_mm"] is None else round(icp["residual_mm"], 2)},  # fmt: skip
+        "mandible": {"overlap_3mm": round(jaw_overlap, 3), "start_opening_deg": jaws[0][2],
                      "rotation_vs_cranium_deg": round(float(np.degrees(np.arccos(np.clip(
                          (np.trace(jaw_rot) - 1) / 2, -1, 1)))), 1)},  # fmt: skip
         "nonrigid": {"levels": nr["levels"], "paired_fraction": round(float(nr["paired"].mean()), 3),
-                     "median_residual_mm": round(float(np.median(nr["residual_mm"][nr["paired"]])), 2)},  # fmt: skip
+                     "median_residual_mm": (round(float(np.median(nr["residual_mm"][nr["paired"]])), 2)
+                                            if nr["paired"].any() else None)},  # fmt: skip
         "timings_s": {"rigid": round(t_rigid, 3), "nonrigid": round(time.perf_counter() - t0 - t_rigid, 3)},
     }
     reg = Registration(A, Ap, rigid_points, moved, S, J, options.sigmas_mm[-1], info)
@@ -406,6 +416,32 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     names = skull_landmark_ids() + [h for h in HELPERS if h in atlas.landmarks.names]
     sample_tree = {p: cKDTree(reg.points[reg.parts == p]) for p in (CRANIUM, MANDIBLE)}
     paired, resid = reg.info["_paired"], reg.info["_residual"]
+    fit = reg.info["cranium"]
+    if not (options.scale_range[0] <= fit["scale"] <= options.scale_range[1]) or fit["overlap_3mm"] < 0.05:
+        raise LandmarkError(
+            f"automatic landmarks: the reference skull does not fit this surface (scale {fit['scale']:.2f}, "
+            f"{100 * fit['overlap_3mm']:.0f} % of its cranium within 3 mm): is there a cranium in the scan, and is "
+            "the bone threshold right? Place the landmarks by hand (--landmarks)")
+    # Is each part there at all? A sample counts only with a partner of its own: on the part's bone, not on bone
+    # the other part already covers (a missing mandible's reference would otherwise settle on the maxilla and the
+    # teeth and look well fitted). Measured: 0.85-0.89 for the sample's mandible at 1-3 mm voxels, 0.88 for the
+    # 3.2 mm headsq, 0.002 for the reference skull with its mandible removed.
+    # The other part's surface is sampled densely (2 mm) and carried by the registration for this test.
+    other = np.full(len(reg.moved), np.inf)
+    for p_, q_ in ((CRANIUM, MANDIBLE), (MANDIBLE, CRANIUM)):
+        a_ = reg.parts == p_
+        dense = atlas.mesh.vertices[atlas.part == q_]
+        if a_.any() and len(dense):
+            dense = reg.forward(dense[subsample(dense, 2.0)], q_)
+            other[a_] = cKDTree(dense).query(reg.moved[a_])[0]
+    supported = paired & (other > options.own_partner_mm)
+    own = {p_: float(supported[reg.parts == p_].mean()) if (reg.parts == p_).any() else 0.0
+           for p_ in (CRANIUM, MANDIBLE)}  # fmt: skip
+    reg.info["own_support"] = {"cranium": round(own[CRANIUM], 3), "mandible": round(own[MANDIBLE], 3)}
+    if own[CRANIUM] < options.min_part_support:
+        raise LandmarkError(f"automatic landmarks: no cranium found ({100 * own[CRANIUM]:.0f} % of the reference "
+                            "cranium found bone of its own); place the landmarks by hand (--landmarks)")
+    absent = {p_ for p_ in (CRANIUM, MANDIBLE) if own[p_] < options.min_part_support}
     inside = None if field_of_view is None else field_of_view.inside
     pos, conf, why, status = {}, {}, {}, {}
     for name in names:
@@ -418,6 +454,11 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
         p = reg.forward(ref[None], part)[0]
         m = np.nonzero(reg.parts == part)[0]
         near = m[sample_tree[part].query_ball_point(ref, options.support_radius_mm)]
+        if part in absent:
+            pos[name], conf[name], status[name] = np.full(3, np.nan), 0.0, "undefined"
+            why[name] = (f"no mandible in the scan: {100 * own[part]:.0f} % of the reference mandible found bone of "
+                         "its own")
+            continue
         coverage = float(paired[near].mean()) if len(near) else 0.0
         res = float(np.median(resid[near][paired[near]])) if paired[near].any() else np.inf
         d, q, _ = closest.query(p[None])
@@ -433,7 +474,8 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
         if coverage < options.min_coverage or snap > options.max_snap_mm:
             pos[name], conf[name], status[name] = np.full(3, np.nan), 0.0, "undefined"
             why[name] = (f"anatomy not found in the scan: {100 * coverage:.0f} % of the reference {label} within "
-                         f"{options.support_radius_mm:.0f} mm found a partner, nearest bone {snap:.1f} mm away")
+                         f"{options.support_radius_mm:.0f} mm found a partner of its own, nearest bone {snap:.1f} mm "
+                         "away")
             continue
         pos[name] = q[0] if name not in HELPERS else p
         c = coverage * np.exp(-((res / 3.0) ** 2)) * np.exp(-((snap / 6.0) ** 2))
@@ -444,12 +486,6 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
                      f"snapped {snap:.1f} mm")
     margin = reg.info["start"]["orientation_margin"]
     ambiguous = margin is not None and margin < options.min_orientation_margin
-    if ambiguous:
-        for name in conf:
-            if status[name] == "defined":
-                conf[name] = round(0.5 * conf[name], 2)
-                why[name] += (f"; the scan has no orientation and the best half-turn fits only {100 * margin:.0f} % "
-                              "better than the next: check the axes")
     # Orientation: symmetry plane of the cranium points that found a partner, Frankfort through po and or.
     t = time.perf_counter()
     cran = (reg.parts == CRANIUM) & paired
@@ -493,7 +529,13 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     caster = RayCaster(skull)
     if options.rules:
         _apply_rules(skull, caster, frame, mframe, pos, conf, why, status)
-    guides, notes = _guides(atlas, reg, skull, caster, frame, pos, status)
+    if ambiguous:  # after the rules, which rebuild the confidences of the points they move
+        for name in conf:
+            if status[name] == "defined":
+                conf[name] = round(0.5 * conf[name], 2)
+                why[name] += (f"; the scan has no orientation and the best half-turn fits only {100 * margin:.0f} % "
+                              "better than the next: check the axes")
+    guides, notes = _guides(atlas, reg, skull, caster, frame, pos, status, absent)
     t_rules = time.perf_counter() - t
     catalogue = skull_landmark_ids()
     lm = LandmarkSet(catalogue, np.array([pos[n] for n in catalogue]), [status[n] for n in catalogue],
@@ -563,11 +605,15 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
         # bisector, the process's mid-height) that a lateral-extreme window does not reproduce.
 
 
-def _guides(atlas: SkullAtlas, reg: Registration, skull: Mesh, caster: RayCaster, frame: HeadFrame, pos, status):
+def _guides(atlas: SkullAtlas, reg: Registration, skull: Mesh, caster: RayCaster, frame: HeadFrame, pos, status,
+            absent=frozenset()):  # fmt: skip
     """Hint guides: the nasal aperture and spine measured on the skull; the teeth guides via the reference skull."""
     guides, notes = {}, {}
     for name, p in atlas.guides.items():
-        guides[name] = reg.forward(p[None], atlas.part_of(name))[0]
+        if atlas.part_of(name) not in absent:
+            guides[name] = reg.forward(p[None], atlas.part_of(name))[0]
+    if MANDIBLE in absent:
+        notes["lower_teeth"] = "no mandible in the scan: no lower-teeth guides (the rules that need them are skipped)"
     notes["teeth"] = ("canine and enamel/root guides carried from the reference skull by the registration (not "
                       "measured on this skull's teeth)")
     if all(status.get(n) == "defined" for n in ("na", "a")):
@@ -590,6 +636,8 @@ def _aperture(skull: Mesh, caster: RayCaster, frame: HeadFrame, na: np.ndarray,
     res = 0.5
     us = np.arange(-25.0, 25.0 + res, res)
     zs = np.arange(ha[2] - 2.0, hn[2], res)
+    if len(zs) < 8:
+        return None  # rhinion not above the A point by a few mm: no aperture to measure
     U, Z = np.meshgrid(us, zs)
     start = np.stack([U.ravel(), np.full(U.size, ha[1] + 60.0), Z.ravel()], axis=1)
     origins = frame.point(start)

@@ -146,6 +146,8 @@ class ClosestPoint:
     def __init__(self, mesh: Mesh):
         import fcpw
 
+        if mesh.n_triangles == 0:
+            raise ValueError("closest points need a mesh with at least one triangle")
         self.mesh = mesh
         self.shift = mesh.vertices.mean(0) if len(mesh.vertices) else np.zeros(3)
         self._scene = fcpw.scene_3D()

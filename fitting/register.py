@@ -40,15 +40,19 @@ class Similarity:
                           other.scale * other.rotation @ self.translation + other.translation)  # fmt: skip
 
 
-def _procrustes(a: np.ndarray, b: np.ndarray, w: np.ndarray, *, scale: bool) -> Similarity:
-    """Weighted least-squares similarity (Umeyama 1991) taking `a` onto `b`."""
+def _procrustes(a: np.ndarray, b: np.ndarray, w: np.ndarray, *, scale: bool | float) -> Similarity:
+    """Weighted least-squares similarity (Umeyama 1991) taking `a` onto `b`; `scale` True fits the scale, False
+    keeps 1, a number keeps that scale (a rigid motion of an already scaled part)."""
     w = w / w.sum()
     ca, cb = w @ a, w @ b
     da, db = a - ca, b - cb
     u, s, vt = np.linalg.svd((da * w[:, None]).T @ db)
     d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
     rot = vt.T @ d @ u.T
-    k = float(np.trace(np.diag(s) @ d) / (w @ (da**2).sum(1))) if scale else 1.0
+    if scale is True:
+        k = float(np.trace(np.diag(s) @ d) / (w @ (da**2).sum(1)))
+    else:
+        k = 1.0 if scale is False else float(scale)
     return Similarity(k, rot, cb - k * rot @ ca)
 
 
@@ -100,14 +104,15 @@ def _pairs(src, src_n, tree, dst, dst_n, max_dist, min_cos):
 
 def similarity_icp(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndarray, *,
                    init: Similarity, iterations: int = 60, max_dist: float = 20.0, trim_pct: float = 80.0,
-                   min_cos: float = 0.3, scale: bool = True, weights: np.ndarray | None = None,
+                   min_cos: float = 0.3, scale: bool | float = True, weights: np.ndarray | None = None,
                    dst_tree: cKDTree | None = None) -> tuple[Similarity, dict]:  # fmt: skip
     """Trimmed two-way similarity ICP of `src` onto `dst`, starting from `init`.
 
     Each step pairs every source point with its closest target point and every target point with its closest source
     point, keeps pairs within `max_dist` whose normals agree (cos >= `min_cos`) and, of those, the best `trim_pct` %;
     then solves the weighted Procrustes problem. Returns the transform and ``{"residual_mm", "overlap", ...}``:
-    `overlap` is the fraction of source points with a target within `max_dist` / 4. `weights` (one per source
+    `overlap` is the fraction of source points with a target within `max_dist` / 4; `residual_mm` is None when
+    too few pairs were found. `scale`: True fits it, False keeps 1, a number keeps that. `weights` (one per source
     point; a target point's pair takes its partner's) lets a small region count as much as a large one.
     """
     dst_tree = dst_tree or cKDTree(dst)
@@ -134,7 +139,7 @@ def similarity_icp(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: n
             break
     moved = T.apply(src)
     d_f, _ = dst_tree.query(moved)
-    return T, {"residual_mm": res, "overlap": float((d_f < max_dist / 4).mean())}
+    return T, {"residual_mm": None if not np.isfinite(res) else res, "overlap": float((d_f < max_dist / 4).mean())}
 
 
 def nonrigid(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndarray, *,

@@ -18,10 +18,12 @@ Steps:
 3. Mandible (the source's mandible is fused to the cranium at the teeth and the joints): the vertices below the
    occlusal plane (z < 44.5 + 0.15 (y + 90) mm, y < 10 mm: lower teeth, body, chin) or in the ramus box
    (-58 < y < 2 mm, 36 < |x| < 58 mm, z < 86 mm), kept where connected to the chin. Chosen on renders of the source
-   (``docs/skull_atlas/parts.png``); the condyle heads above 86 mm stay with the cranium (a few mm of bone).
+   (the mandible is the darker part in ``docs/skull_atlas/landmarks.png``); the condyle heads above 86 mm stay with
+   the cranium (a few mm of bone).
 4. Landmarks: the sample skull (``resources/samples/vhf``: extracted with the defaults) is registered by the
    same articulated fit the detector uses (:func:`facerecon.fitting.autolandmarks.register_atlas`); its reference
-   landmarks and guides are mapped back through that fit and snapped to this surface. The porions (helpers for the
+   landmarks are mapped back through that fit and snapped to this surface, its guides mapped back (not snapped:
+   some, like incisal edges, are not on the bone). The porions (helpers for the
    Frankfort horizontal) are the sample's supraglenoid points moved 6 mm back and 6 mm down in its Frankfort frame
    (the reference's sg rule, inverted). The automatic landmarks therefore reproduce the sample's placement
    conventions; on the sample itself the accuracy test is not a held-out test for the points no rule refines.
@@ -164,16 +166,16 @@ def main(argv: list[str] | None = None) -> int:
         "steps": __doc__.split("Steps:")[1].split("Usage::")[0].strip(),
     }  # fmt: skip
     atomic_write_bytes(out / "atlas.json", [json.dumps(info, indent=1).encode()])
-    (out / "CREDIT.md").write_text(
+    atomic_write_bytes(out / "CREDIT.md", [(
         "# Reference skull\n\n"
         f"`skull_atlas.npz`, `skull_landmarks.mrk.json` and `guides.json` are derived from: {CREDIT}.\n\n"
         "Changes: axes converted to LPS and scaled to approximate millimetres, decimated to 40 000 triangles, "
         "cranium and mandible labelled, landmarks, helper points and guides added (see `atlas.json` and "
-        "`scripts/build_skull_atlas.py`). The derivative is released under the same license, CC BY 3.0.\n")
-    (out / "LICENSE").write_text(
+        "`scripts/build_skull_atlas.py`). The derivative is released under the same license, CC BY 3.0.\n").encode()])
+    atomic_write_bytes(out / "LICENSE", [(
         "The reference skull in this folder is licensed under the Creative Commons Attribution 3.0 Unported "
         "License (CC BY 3.0).\nLegal code: https://creativecommons.org/licenses/by/3.0/legalcode\n\n"
-        f"Attribution: {CREDIT}.\n")
+        f"Attribution: {CREDIT}.\n").encode()])
     print(f"wrote {out}: {len(mesh.vertices)} vertices, {int(part.sum())} on the mandible; "
           f"registration {reg.info['cranium']}, {reg.info['nonrigid']['median_residual_mm']} mm median residual")
     if args.docs:

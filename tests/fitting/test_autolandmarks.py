@@ -16,10 +16,11 @@ import json
 import numpy as np
 import pytest
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from facerecon.cli import main
 from facerecon.fitting.autolandmarks import DetectOptions, FieldOfView, detect_landmarks
-from facerecon.fitting.landmarks import read_markups, skull_landmark_ids
+from facerecon.fitting.landmarks import LandmarkError, read_markups, skull_landmark_ids
 from facerecon.fitting.register import (
     Similarity,
     nonrigid,
@@ -28,9 +29,10 @@ from facerecon.fitting.register import (
     subsample,
     symmetry_plane,
 )
-from facerecon.fitting.skull_atlas import CRANIUM, load_atlas
+from facerecon.fitting.skull_atlas import CRANIUM, MANDIBLE, MANDIBLE_LANDMARKS, load_atlas
 from facerecon.resources import resource_path
 from facerecon.volume.io import load_volume
+from facerecon.volume.mesh import Mesh
 from facerecon.volume.surfaces import extract_surfaces
 
 SAMPLE = resource_path("samples", "vhf")
@@ -58,9 +60,12 @@ def test_symmetry_plane_of_a_turned_skull(cranium_points):
     moved = pts @ R.T + np.array([12.0, -30.0, 5.0])
     plane = symmetry_plane(moved, guess_normal=(1.0, 0.0, 0.0))
     expected = R @ np.array([1.0, 0.0, 0.0])
-    # The reference skull is symmetric to ~1-2 mm: its plane comes back within a degree.
+    # The reference skull is symmetric to ~1-2 mm: its plane comes back within a degree ...
     assert np.degrees(np.arccos(abs(plane["normal"] @ expected))) < 1.0
-    assert plane["eigenvalue"] == pytest.approx(-1.0, abs=1e-6)
+    # ... and at the right place: mirrored in it, the skull lands on itself (median gap under the 5 mm spacing).
+    n, d = plane["normal"], plane["d"]
+    mirrored = moved - 2.0 * ((moved @ n) - d)[:, None] * n
+    assert np.median(cKDTree(moved).query(mirrored)[0]) < 2.5
 
 
 def test_similarity_icp_recovers_a_known_pose(cranium_points):
@@ -200,7 +205,8 @@ def test_without_orientation_the_half_turns_are_tried(sample):
     skull = extract_surfaces(flipped).skull
     det = detect_landmarks(skull, options=DetectOptions(axes_known=False))
     e = [np.linalg.norm(det.landmarks[n] - mapping(reference[n][None])[0]) for n in ("g", "n", "pog", "me")]
-    assert max(e) < 8.0 and det.info["registration"]["start"]["axis_flips"] != [1.0, 1.0, 1.0]
+    # The turn is 180 degrees about the anterior-posterior axis: x and z flip.
+    assert max(e) < 8.0 and det.info["registration"]["start"]["axis_flips"] == [-1.0, 1.0, -1.0]
     # On a whole 1 mm skull the right half-turn wins clearly, so the confidences are not marked down.
     assert "unknown in the file" in det.orientation["axes"] and "ambiguous" not in det.orientation["axes"]
 
@@ -229,5 +235,26 @@ def test_landmarks_command(tmp_path, shared_data, capsys):
     # A folder that is neither a CT nor an extract folder: one line, nothing written.
     bad = tmp_path / "empty"
     bad.mkdir()
+    capsys.readouterr()
     assert main(["landmarks", str(bad), "--out", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("facerecon: error: ") and str(bad) in err[0], err
     assert not (tmp_path / "nothing").exists()
+
+
+def test_missing_parts_are_undefined_or_refused(atlas):
+    """Bone missing inside the scanned box: a skull without its mandible gets no mandible landmarks (the reference
+    mandible would otherwise settle on the maxilla and look well fitted); a mandible alone is refused."""
+    faces = atlas.mesh.faces
+    no_jaw = Mesh(atlas.mesh.vertices, faces[(atlas.part[faces] == CRANIUM).all(1)])
+    det = detect_landmarks(no_jaw, atlas=atlas)
+    undefined = {n for n, s in zip(det.landmarks.names, det.landmarks.status, strict=True) if s == "undefined"}
+    assert undefined == set(MANDIBLE_LANDMARKS) & set(skull_landmark_ids())
+    assert "no mandible" in det.reasons["pog"] and "lower_cej" not in det.guides
+    # The cranium is all there: its landmarks are placed where the reference has them (rules may move the extreme
+    # ones to this skull's own extremes, a few mm).
+    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n]) for n in ("tr", "sd", "or_L", "sg_R", "mp_L")]
+    assert max(err) < 2.0
+    jaw_only = Mesh(atlas.mesh.vertices, faces[(atlas.part[faces] == MANDIBLE).all(1)])
+    with pytest.raises(LandmarkError, match="does not fit|no cranium"):
+        detect_landmarks(jaw_only, atlas=atlas)
