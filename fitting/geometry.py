@@ -158,7 +158,6 @@ class ClosestPoint:
         # surface-area heuristic with wide nodes and the queries are as fast (measured, fcpw 1.2).
         self._scene.build(fcpw.aggregate_type.bvh_longest_axis_center, False)
         self._fcpw = fcpw
-        self._vertex_normals: np.ndarray | None = None
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distances (N,), closest points (N, 3) and triangle ids (N,) for (N, 3) `points` (mm)."""
@@ -172,6 +171,9 @@ class ClosestPoint:
         corners = self.mesh.vertices[self.mesh.faces[tri]]
         closest = _closest_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
         return np.linalg.norm(points - closest, axis=1), closest, tri, corners
+
+    def _vertex_normals_at(self, vertex_ids: np.ndarray) -> np.ndarray:
+        return _area_normals_at(self.mesh, vertex_ids)
 
     def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances (positive outside, along the outward normals), closest points and triangles.
@@ -190,16 +192,27 @@ class ClosestPoint:
         if ambiguous.size:
             # Near an edge or a vertex the face normal can point either way; use the vertex normals interpolated
             # at the closest point instead (they blend the normals of every triangle around that edge or vertex).
-            if self._vertex_normals is None:
-                self._vertex_normals = self.mesh.vertex_normals()
             f = self.mesh.faces[tri[ambiguous]]
             c = corners[ambiguous]
             bary = _barycentric(closest[ambiguous], c[:, 0], c[:, 1], c[:, 2])
-            n = np.einsum("ij,ijk->ik", bary, self._vertex_normals[f])
+            n = np.einsum("ij,ijk->ik", bary, self._vertex_normals_at(f))
             s = np.sign(np.einsum("ij,ij->i", offset[ambiguous], n))
             sign[ambiguous] = np.where(s != 0, s, sign[ambiguous])
         sign[sign == 0] = 1.0
         return sign * dist, closest, tri
+
+
+def _area_normals_at(mesh: Mesh, vertex_ids: np.ndarray) -> np.ndarray:
+    """Unit area-weighted vertex normals of `vertex_ids` (any shape), from only the faces around them."""
+    touch = np.zeros(len(mesh.vertices), bool)
+    touch[vertex_ids.ravel()] = True
+    faces = mesh.faces[touch[mesh.faces].any(axis=1)]
+    v = mesh.vertices
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    acc = np.zeros((len(v), 3))
+    for c in range(3):
+        np.add.at(acc, faces[:, c], fn)
+    return _unit(acc[vertex_ids])
 
 
 def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
