@@ -110,22 +110,23 @@ def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nda
     cp = p - c
     d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
     va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    denom = np.where(np.abs(va + vb + vc) > 1e-300, va + vb + vc, 1.0)
+    total = va + vb + vc
+    denom = np.where(np.abs(total) > 1e-300, total, 1.0)
     v, w = vb / denom, vc / denom
     out = a + ab * v[:, None] + ac * w[:, None]  # inside the face
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # edge regions
-        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        t = d1 / (d1 - d3)
-        out[m] = (a + ab * t[:, None])[m]
-        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        t = d2 / (d2 - d6)
-        out[m] = (a + ac * t[:, None])[m]
-        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        out[m] = (b + (c - b) * t[:, None])[m]
-    # vertex regions last (they take precedence)
-    out[(d1 <= 0) & (d2 <= 0)] = a[(d1 <= 0) & (d2 <= 0)]
+    # Edge regions, then vertex regions (they take precedence); only the rows concerned are computed.
+    m = np.flatnonzero((vc <= 0) & (d1 >= 0) & (d3 <= 0))
+    if m.size:
+        out[m] = a[m] + ab[m] * (d1[m] / np.where(d1[m] != d3[m], d1[m] - d3[m], 1.0))[:, None]
+    m = np.flatnonzero((vb <= 0) & (d2 >= 0) & (d6 <= 0))
+    if m.size:
+        out[m] = a[m] + ac[m] * (d2[m] / np.where(d2[m] != d6[m], d2[m] - d6[m], 1.0))[:, None]
+    m = np.flatnonzero((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0))
+    if m.size:
+        den = (d4[m] - d3[m]) + (d5[m] - d6[m])
+        out[m] = b[m] + (c[m] - b[m]) * ((d4[m] - d3[m]) / np.where(den != 0, den, 1.0))[:, None]
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
     m = (d3 >= 0) & (d4 <= d3)
     out[m] = b[m]
     m = (d6 >= 0) & (d5 <= d6)
@@ -154,9 +155,14 @@ class ClosestPoint:
         self._scene.set_object_count(1)
         self._scene.set_object_vertices(np.asfortranarray((mesh.vertices - self.shift).astype(np.float32)), 0)
         self._scene.set_object_triangles(np.asfortranarray(mesh.faces.astype(np.int32)), 0)
-        # Longest-axis splits, scalar nodes: on the 200 000-triangle skin the build is 2.5x faster than the
-        # surface-area heuristic with wide nodes and the queries are as fast (measured, fcpw 1.2).
-        self._scene.build(fcpw.aggregate_type.bvh_longest_axis_center, False)
+        # Big meshes (the 200 000-triangle skin): longest-axis splits and scalar nodes build 2.5x faster than the
+        # surface-area heuristic with wide nodes, for about the same query time. Small meshes (the 22 000-triangle
+        # reconstruction, queried by every skin vertex): the surface-area tree queries ~25 % faster and builds in
+        # milliseconds anyway (measured, fcpw 1.2).
+        if mesh.n_triangles > 50_000:
+            self._scene.build(fcpw.aggregate_type.bvh_longest_axis_center, False)
+        else:
+            self._scene.build(fcpw.aggregate_type.bvh_surface_area, True)
         self._fcpw = fcpw
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
