@@ -178,9 +178,6 @@ class ClosestPoint:
         closest = _closest_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
         return np.linalg.norm(points - closest, axis=1), closest, tri, corners
 
-    def _vertex_normals_at(self, vertex_ids: np.ndarray) -> np.ndarray:
-        return _area_normals_at(self.mesh, vertex_ids)
-
     def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances (positive outside, along the outward normals), closest points and triangles.
 
@@ -201,24 +198,11 @@ class ClosestPoint:
             f = self.mesh.faces[tri[ambiguous]]
             c = corners[ambiguous]
             bary = _barycentric(closest[ambiguous], c[:, 0], c[:, 1], c[:, 2])
-            n = np.einsum("ij,ijk->ik", bary, self._vertex_normals_at(f))
+            n = np.einsum("ij,ijk->ik", bary, self.mesh.vertex_normals(f))  # from the faces around them only
             s = np.sign(np.einsum("ij,ij->i", offset[ambiguous], n))
             sign[ambiguous] = np.where(s != 0, s, sign[ambiguous])
         sign[sign == 0] = 1.0
         return sign * dist, closest, tri
-
-
-def _area_normals_at(mesh: Mesh, vertex_ids: np.ndarray) -> np.ndarray:
-    """Unit area-weighted vertex normals of `vertex_ids` (any shape), from only the faces around them."""
-    touch = np.zeros(len(mesh.vertices), bool)
-    touch[vertex_ids.ravel()] = True
-    faces = mesh.faces[touch[mesh.faces].any(axis=1)]
-    v = mesh.vertices
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    acc = np.zeros((len(v), 3))
-    for c in range(3):
-        np.add.at(acc, faces[:, c], fn)
-    return _unit(acc[vertex_ids])
 
 
 def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
