@@ -48,10 +48,11 @@ def atlas_provenance() -> dict[str, Any]:
                                                              "guides.json")}}  # fmt: skip
 
 
-def detect_on(volume, skull) -> Detection:
-    """Automatic landmarks on `skull` (extracted from `volume`), with the volume's field of view and axes."""
-    options = DetectOptions(axes_known=bool(volume.meta.get("orientation_known", True)))
-    return detect_landmarks(skull, field_of_view=FieldOfView.of(volume), atlas=load_atlas(), options=options)
+def detect_on(skull, field_of_view: FieldOfView, axes_known: bool) -> Detection:
+    """Automatic landmarks on `skull` with the shipped reference skull, the CT's field of view and whether its
+    patient axes can be trusted (the detection records its parameters in ``info["parameters"]``)."""
+    return detect_landmarks(skull, field_of_view=field_of_view, atlas=load_atlas(),
+                            options=DetectOptions(axes_known=axes_known))  # fmt: skip
 
 
 def write_detection(det: Detection, skull, out: Path, *, provenance: dict[str, Any], title: str,
@@ -116,8 +117,7 @@ def run_landmarks(job: LandmarksJob, *, progress: Progress | None = None) -> dic
     if progress:
         progress(0.65, "registering the reference skull")
     t = time.perf_counter()
-    options = DetectOptions(axes_known=axes_known)
-    det = detect_landmarks(skull, field_of_view=fov, atlas=load_atlas(), options=options)
+    det = detect_on(skull, fov, axes_known)
     timings["detect"] = time.perf_counter() - t
     prov = {"tool": "facerecon landmarks", "input_sha256": source.get("sha256"), "atlas": atlas_provenance()}
     if progress:
@@ -130,7 +130,7 @@ def run_landmarks(job: LandmarksJob, *, progress: Progress | None = None) -> dic
         "tool": "facerecon landmarks",
         "input": source,
         "atlas": prov["atlas"],
-        "parameters": {**options.__dict__, "series_uid": job.series_uid},
+        "parameters": {**det.info["parameters"], "series_uid": job.series_uid},
         **det.summary(),
         "outputs": {**files, "landmarks.json": OUTPUTS["landmarks.json"]},
         "timings_s": {**{k: round(v, 3) for k, v in timings.items()},

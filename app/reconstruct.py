@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from facerecon.extract import scaled
+from facerecon.fitting.autolandmarks import FieldOfView
 from facerecon.fitting.geometry import ClosestPoint
 from facerecon.fitting.hints import Guides, HintOptions, load_guides
 from facerecon.fitting.landmarks import LandmarkError, read_markups, write_markups
@@ -98,6 +99,7 @@ def _landmark_source(job: ReconstructJob, detection) -> dict[str, Any]:
         "low_confidence": [n for n, c in detection.confidence.items() if c < 0.3 and n not in summary["undefined"]],
         "orientation": summary["orientation"],
         "registration": summary["registration"],
+        "parameters": detection.info["parameters"],
     }
 
 
@@ -128,7 +130,7 @@ def run_reconstruct(job: ReconstructJob, *, progress: Progress | None = None, pr
         if progress:
             progress(0.7, "placing the skull landmarks automatically")
         t = time.perf_counter()
-        detection = detect_on(volume, surfaces.skull)
+        detection = detect_on(surfaces.skull, FieldOfView.of(volume), bool(volume.meta.get("orientation_known", True)))
         landmarks = detection.landmarks
         if guides is None:
             guides = Guides(dict(detection.guides), source="automatic (facerecon landmarks)",

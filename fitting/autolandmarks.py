@@ -30,6 +30,7 @@ Every landmark carries a one-line reason (the rule used, or the registration fig
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -111,6 +112,8 @@ class Registration:
     cranium: Similarity
     mandible: Similarity
     sigma_mm: float
+    residual_mm: np.ndarray  # per sample point: distance to the CT skull after the fit
+    paired: np.ndarray  # per sample point: found a partner (within the last level's cut-off, normals agreeing)
     info: dict[str, Any] = field(default_factory=dict)
 
     def motion(self, part: int) -> Similarity:
@@ -250,10 +253,7 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
                                             if nr["paired"].any() else None)},  # fmt: skip
         "timings_s": {"rigid": round(t_rigid, 3), "nonrigid": round(time.perf_counter() - t0 - t_rigid, 3)},
     }
-    reg = Registration(A, Ap, rigid_points, moved, S, J, options.sigmas_mm[-1], info)
-    reg.info["_residual"] = nr["residual_mm"]
-    reg.info["_paired"] = nr["paired"]
-    return reg
+    return Registration(A, Ap, rigid_points, moved, S, J, options.sigmas_mm[-1], nr["residual_mm"], nr["paired"], info)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -300,7 +300,7 @@ class Detection:
             "guides": {k: [round(float(c), 3) for c in v] for k, v in self.guides.items()},
             "guide_notes": self.guide_notes,
             "orientation": self.orientation,
-            "registration": {k: v for k, v in self.info.get("registration", {}).items() if not k.startswith("_")},
+            "registration": self.info.get("registration", {}),
             "timings_s": self.info.get("timings_s", {}),
         }
 
@@ -415,7 +415,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     closest = ClosestPoint(skull)
     names = skull_landmark_ids() + [h for h in HELPERS if h in atlas.landmarks.names]
     sample_tree = {p: cKDTree(reg.points[reg.parts == p]) for p in (CRANIUM, MANDIBLE)}
-    paired, resid = reg.info["_paired"], reg.info["_residual"]
+    paired, resid = reg.paired, reg.residual_mm
     fit = reg.info["cranium"]
     if not (options.scale_range[0] <= fit["scale"] <= options.scale_range[1]) or fit["overlap_3mm"] < 0.05:
         raise LandmarkError(
@@ -540,7 +540,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     catalogue = skull_landmark_ids()
     lm = LandmarkSet(catalogue, np.array([pos[n] for n in catalogue]), [status[n] for n in catalogue],
                      [why[n] for n in catalogue], {"automatic": True})  # fmt: skip
-    info = {"registration": reg.info,
+    info = {"registration": reg.info, "parameters": dataclasses.asdict(options),
             "helpers": {h: pos[h].round(3).tolist() for h in HELPERS if status.get(h) == "defined"},
             "timings_s": {"registration": round(t_reg, 3), "orientation": round(t_orient, 3),
                           "rules_and_guides": round(t_rules, 3),

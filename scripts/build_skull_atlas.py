@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         "landmarks_from": {"sample": "resources/samples/vhf", "sha256": {
             "skull_landmarks.mrk.json": sha256(SAMPLE / "skull_landmarks.mrk.json"),
             "guides.json": sha256(SAMPLE / "guides.json"), "vhf_head_1mm.mha": sha256(SAMPLE / "vhf_head_1mm.mha")},
-            "registration": {k: v for k, v in reg.info.items() if not k.startswith("_")}},
+            "registration": reg.info},
         "steps": __doc__.split("Steps:")[1].split("Usage::")[0].strip(),
     }  # fmt: skip
     atomic_write_bytes(out / "atlas.json", [json.dumps(info, indent=1).encode()])
