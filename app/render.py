@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,22 @@ def _plotter(shape: tuple[int, int], window_size: tuple[int, int]):
     return pv.Plotter(off_screen=True, shape=shape, window_size=list(window_size), border=False)
 
 
+@contextmanager
+def _panels(shape: tuple[int, int], window_size: tuple[int, int]):
+    """An off-screen plotter of `shape` subplots, closed however the drawing ends."""
+    plotter = _plotter(shape, window_size)
+    try:
+        yield plotter
+    finally:
+        plotter.close()
+
+
+def centre_radius(mesh: Mesh) -> tuple[np.ndarray, float]:
+    """Centre and half-diagonal of a mesh's bounding box (camera framing)."""
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    return 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+
+
 def _set_view(plotter, centre: np.ndarray, radius: float, view: str | tuple) -> None:
     """Camera on `view` (a VIEWS name, or ``(direction towards the camera, up)`` in LPS) around `centre`."""
     direction, up = VIEWS[view] if isinstance(view, str) else view
@@ -61,11 +78,9 @@ def render_skull_in_skin(
 ) -> Path:
     """Front and left views of the skull inside a translucent skin, written atomically as PNG."""
     path = Path(path)
-    plotter = _plotter((1, 2), window_size)
-    try:
+    with _panels((1, 2), window_size) as plotter:
         skin_pv, skull_pv = to_pyvista(skin, normals=False), to_pyvista(skull, normals=False)
-        lo, hi = skin.vertices.min(0), skin.vertices.max(0)
-        centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+        centre, radius = centre_radius(skin)
         for col, view in enumerate(("front", "left")):
             plotter.subplot(0, col)
             plotter.set_background("#1d232b")
@@ -77,8 +92,6 @@ def render_skull_in_skin(
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
             _set_view(plotter, centre, radius, view)
         image = plotter.screenshot(return_img=True)
-    finally:
-        plotter.close()
     _write_png(image, path, provenance)
     return path
 
@@ -114,12 +127,10 @@ def render_reconstruction(
 ) -> Path:
     """2 × 2 panel: the reconstruction front and left; over the skull (front); over the true skin (left)."""
     path = Path(path)
-    plotter = _plotter((2, 2), window_size)
-    try:
+    with _panels((2, 2), window_size) as plotter:
         recon_pv, skull_pv = to_pyvista(recon, normals=False), to_pyvista(skull, normals=False)
         truth_pv = to_pyvista(true_skin, normals=False) if true_skin is not None else None
-        lo, hi = recon.vertices.min(0), recon.vertices.max(0)
-        centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+        centre, radius = centre_radius(recon)
         panels = [
             ((0, 0), "front", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
             ((0, 1), "left", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
@@ -136,8 +147,6 @@ def render_reconstruction(
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
             _set_view(plotter, centre, radius * 0.8, view)
         image = plotter.screenshot(return_img=True)
-    finally:
-        plotter.close()
     _write_png(image, path, provenance)
     return path
 
@@ -154,9 +163,7 @@ def render_landmarks(
     import pyvista as pv
 
     path = Path(path)
-
-    plotter = _plotter((1, 2), window_size)
-    try:
+    with _panels((1, 2), window_size) as plotter:
         skull_pv = to_pyvista(skull, normals=False)
         if scalars is not None:
             skull_pv.point_data["part"] = scalars
@@ -165,9 +172,7 @@ def render_landmarks(
         pts = landmarks.points_lps[defined].reshape(-1, 3)
         labels = [landmarks.names[i] for i in defined]
         conf = np.array([confidence.get(n, 1.0) for n in labels]) if confidence else None
-        lo, hi = skull.vertices.min(0), skull.vertices.max(0)
-        centre = 0.5 * (lo + hi)
-        radius = 0.5 * float(np.linalg.norm(hi - lo))
+        centre, radius = centre_radius(skull)
         if len(pts):
             centre = 0.5 * (centre + pts.mean(0))
         if frame is not None:
@@ -202,7 +207,5 @@ def render_landmarks(
             plotter.add_text(text, font_size=10, color="white")
             _set_view(plotter, centre, radius * 0.85, camera)
         image = plotter.screenshot(return_img=True)
-    finally:
-        plotter.close()
     _write_png(image, path, provenance)
     return path

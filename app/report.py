@@ -15,7 +15,7 @@ from facerecon.evaluate import COLOUR_LIMIT_MM, error_colours
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, Evaluation
 from facerecon.fitting.frame import HeadFrame, head_frame
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
-from facerecon.render import BONE_RGB, SKIN_RGB, _plotter, _set_view, png_bytes, to_pyvista
+from facerecon.render import BONE_RGB, SKIN_RGB, _panels, _set_view, centre_radius, png_bytes, to_pyvista
 from facerecon.volume.mesh import Mesh, atomic_write_bytes
 
 TRUTH_RGB = (0.35, 0.55, 0.95)
@@ -39,19 +39,13 @@ def _img(png: bytes, alt: str) -> str:
     return f'<img alt="{_e(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
 
 
-def _centre_radius(mesh: Mesh) -> tuple[np.ndarray, float]:
-    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
-    return 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
-
-
 def render_heat_maps(recon: Mesh, signed: np.ndarray, window_size=(960, 400)) -> bytes:
     """Front, left and oblique views of the reconstruction coloured by signed distance (grey outside the face)."""
     views = ("front", "left", "oblique")
-    plotter = _plotter((1, len(views)), window_size)
-    try:
+    with _panels((1, len(views)), window_size) as plotter:
         poly = to_pyvista(recon, normals=False)
         poly.point_data["rgb"] = error_colours(signed)
-        centre, radius = _centre_radius(recon)
+        centre, radius = centre_radius(recon)
         for col, view in enumerate(views):
             plotter.subplot(0, col)
             plotter.set_background("#1d232b")
@@ -59,18 +53,15 @@ def render_heat_maps(recon: Mesh, signed: np.ndarray, window_size=(960, 400)) ->
             plotter.add_text(view, font_size=9, color="white")
             _set_view(plotter, centre, radius * 0.8, view)
         return png_bytes(plotter.screenshot(return_img=True))
-    finally:
-        plotter.close()
 
 
 def render_superimposition(recon: Mesh, truth_skin: Mesh, skull: Mesh, window_size=(960, 520)) -> bytes:
     """Front and left: translucent reconstruction over the (translucent, blue) true skin with the skull inside."""
-    plotter = _plotter((1, 2), window_size)
-    try:
+    with _panels((1, 2), window_size) as plotter:
         meshes = [(to_pyvista(skull, normals=False), BONE_RGB, 1.0),
                   (to_pyvista(truth_skin, normals=False), TRUTH_RGB, 0.35),
                   (to_pyvista(recon, normals=False), SKIN_RGB, 0.5)]  # fmt: skip
-        centre, radius = _centre_radius(recon)
+        centre, radius = centre_radius(recon)
         for col, view in enumerate(("front", "left")):
             plotter.subplot(0, col)
             plotter.set_background("#1d232b")
@@ -79,8 +70,6 @@ def render_superimposition(recon: Mesh, truth_skin: Mesh, skull: Mesh, window_si
             plotter.add_text(f"{view}: reconstruction (skin) over true skin (blue), skull", font_size=8, color="white")
             _set_view(plotter, centre, radius * 0.85, view)
         return png_bytes(plotter.screenshot(return_img=True))
-    finally:
-        plotter.close()
 
 
 # --- inline SVG ------------------------------------------------------------------------------------------------------
