@@ -155,14 +155,41 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     return seconds, ratios, info
 
 
-def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
-    """Automatic landmarks on the bundled sample: time after extraction (the `landmarks` command on an extract
-    folder, picture included), accuracy against the sample's reference, and the same on a turned and a coarser
-    copy of the sample (the reference moved with it)."""
+def turned_copy(volume, rotation):
+    """The same CT with the patient turned by `rotation` (LPS) about the grid's centre: its voxels unchanged, its
+    direction cosines and origin turned. Returns the copy and the map of LPS points into it."""
+    import dataclasses
+
+    import numpy as np
+
+    m = volume.ijk_to_lps
+    centre = m[:3, :3] @ ((np.array(volume.shape_ijk) - 1) / 2) + m[:3, 3]
+    turned = dataclasses.replace(volume, direction=rotation @ volume.direction,
+                                 origin=rotation @ (volume.origin - centre) + centre)  # fmt: skip
+    return turned, lambda p: (p - centre) @ rotation.T + centre
+
+
+def coarser_copy(volume, spacing_mm: float):
+    """The same CT on a coarser isotropic grid, as a coarser scanner would give it: box-averaged over the new
+    voxel size, then trilinearly resampled; the grid's corner voxels keep their positions."""
     import dataclasses
 
     import numpy as np
     from scipy import ndimage
+
+    factor = volume.spacing / spacing_mm  # (i, j, k)
+    box = np.maximum(1, np.round(1.0 / factor)).astype(int)[::-1]
+    hu = ndimage.zoom(ndimage.uniform_filter(volume.hu.astype(np.float32), size=box), factor[::-1], order=1)
+    n_old, n_new = np.array(volume.hu.shape[::-1]), np.array(hu.shape[::-1])
+    return dataclasses.replace(volume, hu=hu, spacing=volume.spacing * (n_old - 1) / (n_new - 1))
+
+
+def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
+    """Automatic landmarks on the bundled sample: time after extraction (the `landmarks` command on an extract
+    folder, picture included), accuracy against the sample's reference, and the same on a turned and a coarser
+    copy of the sample (the reference moved with it)."""
+
+    import numpy as np
 
     from facerecon.extract import run_extract
     from facerecon.fitting.autolandmarks import FieldOfView, detect_landmarks
@@ -197,16 +224,10 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
 
     volume = load_volume(sample / "vhf_head_1mm.mha")
     info["sample"] = errors(volume)
-    centre = volume.ijk_to_lps[:3, :3] @ ((np.array(volume.shape_ijk) - 1) / 2) + volume.ijk_to_lps[:3, 3]
     for label, R in (("pitch_20", rotation_about([1, 0, 0], 20.0)),
                      ("yaw_15_roll_-15", rotation_about([0, 0, 1], 15.0) @ rotation_about([0, 1, 0], -15.0))):
-        turned = dataclasses.replace(volume, direction=R @ volume.direction,
-                                     origin=R @ (volume.origin - centre) + centre)  # fmt: skip
-        info[label] = errors(turned, lambda p, R=R: (p - centre) @ R.T + centre)
-    hu = ndimage.zoom(ndimage.uniform_filter(volume.hu.astype(np.float32), size=2), (volume.spacing / 2.0)[::-1],
-                      order=1)  # fmt: skip
-    n_old, n_new = np.array(volume.hu.shape[::-1]), np.array(hu.shape[::-1])
-    info["voxels_2mm"] = errors(dataclasses.replace(volume, hu=hu, spacing=volume.spacing * (n_old - 1) / (n_new - 1)))
+        info[label] = errors(*turned_copy(volume, R))
+    info["voxels_2mm"] = errors(coarser_copy(volume, 2.0))
     info["reference_note"] = ("the reference skull's landmarks were mapped from this sample's reference, so the "
                               "'sample' row is in-sample for the landmarks no rule refines; the other rows test that "
                               "the landmarks move with the head")  # fmt: skip

@@ -10,14 +10,13 @@ only if it says so (confidence < 0.3) -- thin bone (the edentulous alveolar ridg
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
 import pytest
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from facerecon.bench import coarser_copy, turned_copy
 from facerecon.cli import main
 from facerecon.fitting.autolandmarks import DetectOptions, FieldOfView, detect_landmarks
 from facerecon.fitting.landmarks import LandmarkError, read_markups, skull_landmark_ids
@@ -115,12 +114,6 @@ def _errors(volume, reference, mapping=lambda p: p):
     return det, errors
 
 
-def _rotated(volume, R):
-    centre = volume.ijk_to_lps[:3, :3] @ ((np.array(volume.shape_ijk) - 1) / 2) + volume.ijk_to_lps[:3, 3]
-    turned = dataclasses.replace(volume, direction=R @ volume.direction, origin=R @ (volume.origin - centre) + centre)
-    return turned, lambda p: (p - centre) @ R.T + centre
-
-
 @pytest.fixture(scope="module")
 def on_sample(sample):
     volume, reference = sample
@@ -155,7 +148,7 @@ def test_landmarks_move_with_a_turned_head(sample, turn):
     volume, reference = sample
     label, axis, angle = turn
     R = rotation_about(axis, angle) if axis else rotation_about([0, 0, 1], 15.0) @ rotation_about([0, 1, 0], -15.0)
-    turned, mapping = _rotated(volume, R)
+    turned, mapping = turned_copy(volume, R)
     det, errors = _errors(turned, reference, mapping)
     e = np.array(list(errors.values()))
     assert e.mean() <= 3.0 and e.max() <= 8.0, (label, {k: round(v, 1) for k, v in errors.items() if v > 5})
@@ -167,10 +160,7 @@ def test_landmarks_move_with_a_turned_head(sample, turn):
 def test_landmarks_survive_resampling_and_recalibration(sample):
     volume, reference = sample
     # 2 mm voxels, as a coarser scanner would give them (box-averaged, then resampled).
-    f = volume.spacing / 2.0
-    hu = ndimage.zoom(ndimage.uniform_filter(volume.hu.astype(np.float32), size=2), f[::-1], order=1)
-    n_old, n_new = np.array(volume.hu.shape[::-1]), np.array(hu.shape[::-1])
-    coarse = dataclasses.replace(volume, hu=hu, spacing=volume.spacing * (n_old - 1) / (n_new - 1))
+    coarse = coarser_copy(volume, 2.0)
     det, errors = _errors(coarse, reference)
     e = np.array(list(errors.values()))
     assert e.mean() <= 3.0
@@ -201,7 +191,7 @@ def test_a_scan_without_the_vault_leaves_its_landmarks_undefined(shared_data):
 def test_without_orientation_the_half_turns_are_tried(sample):
     """A raw volume whose axes are unknown may be upside down: the detector then tries the half-turns."""
     volume, reference = sample
-    flipped, mapping = _rotated(volume, rotation_about([0.0, 1.0, 0.0], 180.0))
+    flipped, mapping = turned_copy(volume, rotation_about([0.0, 1.0, 0.0], 180.0))
     skull = extract_surfaces(flipped).skull
     det = detect_landmarks(skull, options=DetectOptions(axes_known=False))
     e = [np.linalg.norm(det.landmarks[n] - mapping(reference[n][None])[0]) for n in ("g", "n", "pog", "me")]
