@@ -45,6 +45,7 @@ from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
 from facerecon.fitting.landmarks import LandmarkSet, skull_landmark_ids, write_markups
+from facerecon.fitting.register import symmetry_plane
 from facerecon.volume.io import load_volume
 from facerecon.volume.mesh import Mesh, atomic_write_bytes
 from facerecon.volume.model import Volume
@@ -174,39 +175,6 @@ def closest_on_mesh(mesh: Mesh, points: np.ndarray) -> tuple[np.ndarray, np.ndar
         out.append(c)
         dist.append(float(d2) ** 0.5)
     return np.array(out), np.array(dist)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Midsagittal plane
-# ---------------------------------------------------------------------------------------------------------------
-def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    rot = vt.T @ d @ u.T
-    return rot, cb - rot @ ca
-
-
-def midsagittal_plane(points: np.ndarray, *, iterations: int = 400, trim: float = 85.0) -> dict:
-    """Symmetry plane n.x = d of `points` by mirror ICP (trimmed to the best `trim` % of pairs each step)."""
-    tree = cKDTree(points)
-    A = np.diag([-1.0, 1.0, 1.0])
-    b = np.array([2.0 * np.median(points[:, 0]), 0.0, 0.0])
-    it = 0
-    for it in range(iterations):  # noqa: B007 - `it` is reported
-        moved = points @ A.T + b
-        dist, idx = tree.query(moved)
-        keep = dist < np.percentile(dist, trim)
-        rot, t = _kabsch(moved[keep], points[idx[keep]])
-        A, b = rot @ A, rot @ b + t
-        if np.abs(rot - np.eye(3)).max() < 1e-7 and np.abs(t).max() < 1e-5:
-            break
-    w, vec = np.linalg.eigh(0.5 * (A + A.T))
-    n = vec[:, 0] * np.sign(vec[0, 0])
-    mid = 0.5 * (points + points @ A.T + b)
-    return {"normal": n, "d": float(np.mean(mid @ n)), "iterations": it + 1,
-            "mean_residual_mm": float(dist[keep].mean()), "eigenvalue": float(w[0])}  # fmt: skip
-
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -394,11 +362,11 @@ class Placer:
 
     def build_frame(self) -> Frame:
         sk = self.scene.skull.vertices
-        plane = midsagittal_plane(sk[sk[:, 2] > CRANIUM_MIN_Z][::2])
+        plane = symmetry_plane(sk[sk[:, 2] > CRANIUM_MIN_Z][::2], iterations=400, trim_pct=85.0)
         self.plane = plane
         n, d = plane["normal"], plane["d"]
         self.log(f"midsagittal plane: n = {np.round(n, 5).tolist()}, d = {d:.3f} mm, "
-                 f"residual {plane['mean_residual_mm']:.2f} mm, {plane['iterations']} ICP steps")  # fmt: skip
+                 f"residual {plane['residual_mm']:.2f} mm, {plane['iterations']} ICP steps")  # fmt: skip
         centre = sk.mean(0)
         frame = Frame(n, np.array([0.0, 0.0, 1.0]), centre - (centre @ n - d) * n)
         for _ in range(4):
@@ -593,7 +561,7 @@ class Placer:
     def build_mandible_frame(self) -> Frame:
         """The mandible's own symmetry plane (mirror ICP on its body); it can sit askew of the cranium when open."""
         F = self.frame
-        plane = midsagittal_plane(self.mandible_points())
+        plane = symmetry_plane(self.mandible_points(), iterations=400, trim_pct=85.0)
         n, d = plane["normal"], plane["d"]
         n = n * np.sign(n @ F.R[0])
         d = d * np.sign(plane["normal"] @ F.R[0])
@@ -1321,7 +1289,7 @@ def main(argv: list[str] | None = None) -> int:
         "skull_mesh": {"extract_surfaces": "defaults", "triangles": scene.skull.n_triangles},
         "midsagittal_plane": {"normal_lps": np.round(n, 6).tolist(), "d_mm": round(d, 4),
                               "definition": "n . p = d (LPS mm); mirror-ICP symmetry plane of the cranium",
-                              "mean_residual_mm": round(P.plane["mean_residual_mm"], 3)},
+                              "mean_residual_mm": round(P.plane["residual_mm"], 3)},
         "mandible_plane": {"normal_lps": np.round(P.mandible_plane["normal"], 6).tolist(),
                            "d_mm": round(P.mandible_plane["d"], 4)},
         "frankfort_frame": frame_dict(P.frame),
@@ -1400,7 +1368,7 @@ def write_docs_table(P: Placer, res: dict, values: dict) -> None:
         "",
         f"- Bone level {P.scene.level:.1f} HU; skull mesh {P.scene.skull.n_triangles:,} triangles.",
         f"- Midsagittal plane (mirror-ICP of the cranium above the palate): n = ({n[0]:.5f}, {n[1]:.5f}, {n[2]:.5f}),"
-        f" n·p = {d:.3f} mm (LPS); mean mirror residual {P.plane['mean_residual_mm']:.2f} mm.",
+        f" n·p = {d:.3f} mm (LPS); mean mirror residual {P.plane['residual_mm']:.2f} mm.",
         f"- Frankfort frame: x' = n, z' ⟂ FH (both porions, mean orbitale) = ({F.R[2][0]:.5f}, {F.R[2][1]:.5f}, "
         f"{F.R[2][2]:.5f}); 'anterior', 'lowest', 'most lateral' below refer to it.",
         f"- The mandible has its own symmetry plane (n = {np.round(P.mandible_plane['normal'], 4).tolist()}); its "
