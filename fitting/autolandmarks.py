@@ -443,6 +443,11 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
                             "cranium found bone of its own); place the landmarks by hand (--landmarks)")
     absent = {p_ for p_ in (CRANIUM, MANDIBLE) if own[p_] < options.min_part_support}
     inside = None if field_of_view is None else field_of_view.inside
+    carried = {}  # every reference landmark carried into the CT, one batch per part
+    for part_ in (CRANIUM, MANDIBLE):
+        mine = [n for n in names if n in atlas.landmarks and atlas.part_of(n) == part_]
+        if mine:
+            carried.update(zip(mine, reg.forward(np.array([atlas.landmarks[n] for n in mine]), part_), strict=True))
     pos, conf, why, status = {}, {}, {}, {}
     for name in names:
         if name not in atlas.landmarks:
@@ -451,7 +456,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
             continue
         part = atlas.part_of(name)
         ref = atlas.landmarks[name]
-        p = reg.forward(ref[None], part)[0]
+        p = carried[name]
         m = np.nonzero(reg.parts == part)[0]
         near = m[sample_tree[part].query_ball_point(ref, options.support_radius_mm)]
         if part in absent:
