@@ -30,6 +30,7 @@ $(BIN)/python:
 venv: $(BIN)/python
 	$(BIN)/python -m pip install -q ".[test,compressed]"
 	$(BIN)/python -m pip install -q --no-deps --force-reinstall .
+	$(BIN)/python -m facerecon.fitting._bvh
 
 demo: setup
 	$(BIN)/facerecon demo --out $(OUT)

@@ -130,7 +130,7 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     truth_demo = versus_true_skin(demo_fit.mesh, template.region, template.region_names, truth_cp)
 
     # The evaluation's distance work, both directions (reconstruction -> true skin, true skin -> reconstruction):
-    # exact distances (FCPW bounding-volume hierarchies, builds included) against VTK's implicit distance on the
+    # exact distances (our float64 bounding-volume hierarchies, builds included) against VTK's implicit distance on the
     # same points.
     recon, skin = result.mesh, surfaces.skin
 

@@ -87,8 +87,9 @@ def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress 
         "inputs": {"reconstruction": sha256_file(folder / "reconstruction.ply"),
                    "truth": hash_input(truth_path), "reconstruction_record": sha256_file(record_path)},  # fmt: skip
         "thresholds": surfaces.thresholds.as_dict(),
-        "distance_method": ("exact point-to-triangle (closest triangle from an FCPW BVH, distance in float64); sign "
-                            "from the closest triangles' normals"),
+        "distance_method": ("exact point-to-triangle in float64 (bounding-volume hierarchy over every triangle); "
+                            "sign from the closest triangle's normal, or the interpolated vertex normals where the "
+                            "closest point is on an edge or vertex"),
         "timings_s": {"total": round(time.perf_counter() - t0, 3)},
         "environment": environment(),
     }

@@ -14,7 +14,8 @@ from typing import Any
 from facerecon import __version__
 from facerecon.volume.mesh import atomic_write_bytes
 
-_PACKAGES = ("numpy", "scipy", "scikit-image", "pydicom", "vtk", "pyvista", "fast-simplification", "nibabel")
+_PACKAGES = ("numpy", "scipy", "scikit-image", "pydicom", "vtk", "pyvista", "fast-simplification", "nibabel", "embreex",
+             "numba")
 
 
 def sha256_file(path: Path) -> str:

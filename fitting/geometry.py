@@ -1,4 +1,4 @@
-"""Mesh queries used by the fitting: ray casting (Embree), exact closest points (FCPW + float64), smoothed normals.
+"""Mesh queries used by the fitting: ray casting (Embree), exact closest points (float64 BVH), smoothed normals.
 
 All inputs and outputs are in LPS mm. Embree works in float32, so meshes are shifted to their own centroid first
 (CT coordinates reach ~2000 mm, where float32 keeps only ~1e-4 mm).
@@ -6,12 +6,18 @@ All inputs and outputs are in LPS mm. Embree works in float32, so meshes are shi
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from facerecon.volume.mesh import Mesh
+
+# Points per block of a closest-point query; blocks are spread over the cores (small enough to balance 2-8 cores on
+# the 100 000 skin vertices, large enough that thread hand-offs cost nothing).
+_BLOCK = 4096
 
 
 @dataclass
@@ -101,82 +107,51 @@ def brute_force_first_hit(mesh: Mesh, origins: np.ndarray, directions: np.ndarra
     return Hits(dist, tri, bary)
 
 
-def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Closest points on triangles (a, b, c) to points p, all (N, 3) (Ericson, Real-Time Collision Detection 5.1.5)."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    total = va + vb + vc
-    denom = np.where(np.abs(total) > 1e-300, total, 1.0)
-    v, w = vb / denom, vc / denom
-    out = a + ab * v[:, None] + ac * w[:, None]  # inside the face
-    # Edge regions, then vertex regions (they take precedence); only the rows concerned are computed.
-    m = np.flatnonzero((vc <= 0) & (d1 >= 0) & (d3 <= 0))
-    if m.size:
-        out[m] = a[m] + ab[m] * (d1[m] / np.where(d1[m] != d3[m], d1[m] - d3[m], 1.0))[:, None]
-    m = np.flatnonzero((vb <= 0) & (d2 >= 0) & (d6 <= 0))
-    if m.size:
-        out[m] = a[m] + ac[m] * (d2[m] / np.where(d2[m] != d6[m], d2[m] - d6[m], 1.0))[:, None]
-    m = np.flatnonzero((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0))
-    if m.size:
-        den = (d4[m] - d3[m]) + (d5[m] - d6[m])
-        out[m] = b[m] + (c[m] - b[m]) * ((d4[m] - d3[m]) / np.where(den != 0, den, 1.0))[:, None]
-    m = (d1 <= 0) & (d2 <= 0)
-    out[m] = a[m]
-    m = (d3 >= 0) & (d4 <= d3)
-    out[m] = b[m]
-    m = (d6 >= 0) & (d5 <= d6)
-    out[m] = c[m]
-    return out
-
-
 class ClosestPoint:
     """Exact closest points on a triangle mesh, with a robust inside/outside sign.
 
-    The closest triangle of each point comes from FCPW's vectorised bounding-volume hierarchy (Sawhney 2021, built
-    once, float32 about the mesh's centre); the closest point on that triangle and its distance are then computed in
-    float64 (:func:`_closest_on_triangles`), so the figures are exact point-to-triangle distances. A float32 near-tie
-    between two triangles (distances equal to ~1e-4 mm) can pick the other one, which changes the distance by less
-    than that.
+    A bounding-volume hierarchy over the triangles (:mod:`facerecon.fitting._bvh`, compiled, float64) gives each
+    point its closest triangle and the closest point on it, so a distance is the exact point-to-triangle distance up
+    to float64 rounding. The points are queried in fixed blocks on all cores; the block layout does not depend on the
+    number of cores, so results are the same on every machine.
     """
 
     def __init__(self, mesh: Mesh):
-        import fcpw
+        from facerecon.fitting import _bvh
 
         if mesh.n_triangles == 0:
             raise ValueError("closest points need a mesh with at least one triangle")
         self.mesh = mesh
-        self.shift = mesh.vertices.mean(0) if len(mesh.vertices) else np.zeros(3)
-        self._scene = fcpw.scene_3D()
-        self._scene.set_object_count(1)
-        self._scene.set_object_vertices(np.asfortranarray((mesh.vertices - self.shift).astype(np.float32)), 0)
-        self._scene.set_object_triangles(np.asfortranarray(mesh.faces.astype(np.int32)), 0)
-        # Big meshes (the 200 000-triangle skin): longest-axis splits and scalar nodes build 2.5x faster than the
-        # surface-area heuristic with wide nodes, for about the same query time. Small meshes (the 22 000-triangle
-        # reconstruction, queried by every skin vertex): the surface-area tree queries ~25 % faster and builds in
-        # milliseconds anyway (measured, fcpw 1.2).
-        if mesh.n_triangles > 50_000:
-            self._scene.build(fcpw.aggregate_type.bvh_longest_axis_center, False)
-        else:
-            self._scene.build(fcpw.aggregate_type.bvh_surface_area, True)
-        self._fcpw = fcpw
+        self._bvh = _bvh
+        (self._box, self._child, self._first, self._count, self._depth, self._order, self._corner, self._edge1,
+         self._edge2) = _bvh.build(np.ascontiguousarray(mesh.vertices, np.float64),
+                                   np.ascontiguousarray(mesh.faces, np.int64))  # fmt: skip
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distances (N,), closest points (N, 3) and triangle ids (N,) for (N, 3) `points` (mm)."""
-        return self._query(np.atleast_2d(np.asarray(points, float)))[:3]
+        return self._query(points)[:3]
 
-    def _query(self, points: np.ndarray):
-        q = np.asfortranarray((points - self.shift).astype(np.float32))
-        hits = self._fcpw.interaction_3D_list()
-        self._scene.find_closest_points(q, np.full(len(q), np.inf, np.float32), hits)
-        tri = np.fromiter((h.primitive_index for h in hits), np.int64, len(q))
-        corners = self.mesh.vertices[self.mesh.faces[tri]]
-        closest = _closest_on_triangles(points, corners[:, 0], corners[:, 1], corners[:, 2])
-        return np.linalg.norm(points - closest, axis=1), closest, tri, corners
+    def _query(self, points: np.ndarray) -> tuple[np.ndarray, ...]:
+        points = np.ascontiguousarray(np.atleast_2d(np.asarray(points, np.float64)))
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError("points must be finite; got NaN or infinite coordinates")
+        n = len(points)
+        tree = (self._box, self._child, self._first, self._count, self._depth, self._corner, self._edge1, self._edge2)
+        slot, weights, dist = np.empty(n, np.int64), np.empty((n, 2)), np.empty(n)
+        closest, along, cos = np.empty((n, 3)), np.empty(n), np.empty(n)
+
+        def block(begin: int) -> None:
+            self._bvh.closest(points, begin, min(begin + _BLOCK, n), *tree, slot, weights, dist, closest, along, cos)
+
+        starts = range(0, n, _BLOCK)
+        if len(starts) > 1:  # the compiled query releases the GIL: threads use every core
+            with ThreadPoolExecutor(max_workers=min(len(starts), os.cpu_count() or 1)) as pool:
+                list(pool.map(block, starts))
+        elif n:
+            block(0)
+        return dist, closest, self._order[slot], weights, along, cos
 
     def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances (positive outside, along the outward normals), closest points and triangles.
@@ -184,37 +159,20 @@ class ClosestPoint:
         Where the closest point lies on an edge or vertex, the normals of every triangle touching it are summed
         (a pseudo-normal), so such points are classified consistently.
         """
-        points = np.atleast_2d(np.asarray(points, float))
-        dist, closest, tri, corners = self._query(points)
-        offset = points - closest
-        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # the hit faces only
-        along = np.einsum("ij,ij->i", offset, normals)
+        dist, closest, tri, weights, along, cos = self._query(points)
         sign = np.sign(along)
-        cos = np.abs(along) / np.maximum(dist * np.linalg.norm(normals, axis=1), 1e-300)
         ambiguous = np.flatnonzero((cos < 0.3) & (dist > 1e-9))
         if ambiguous.size:
             # Near an edge or a vertex the face normal can point either way; use the vertex normals interpolated
             # at the closest point instead (they blend the normals of every triangle around that edge or vertex).
-            f = self.mesh.faces[tri[ambiguous]]
-            c = corners[ambiguous]
-            bary = _barycentric(closest[ambiguous], c[:, 0], c[:, 1], c[:, 2])
-            n = np.einsum("ij,ijk->ik", bary, self.mesh.vertex_normals(f))  # from the faces around them only
-            s = np.sign(np.einsum("ij,ij->i", offset[ambiguous], n))
+            v, w = weights[ambiguous, 0], weights[ambiguous, 1]
+            bary = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, 1.0)
+            n = np.einsum("ij,ijk->ik", bary, self.mesh.vertex_normals(self.mesh.faces[tri[ambiguous]]))
+            offset = np.atleast_2d(np.asarray(points, np.float64))[ambiguous] - closest[ambiguous]
+            s = np.sign(np.einsum("ij,ij->i", offset, n))
             sign[ambiguous] = np.where(s != 0, s, sign[ambiguous])
         sign[sign == 0] = 1.0
         return sign * dist, closest, tri
-
-
-def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """(N, 3) barycentric coordinates of points p in triangles (a, b, c), clipped to the triangle."""
-    v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
-    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
-    den = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-300, d00 * d11 - d01 * d01, 1.0)
-    w1 = (d11 * d20 - d01 * d21) / den
-    w2 = (d00 * d21 - d01 * d20) / den
-    out = np.clip(np.stack([1.0 - w1 - w2, w1, w2], axis=1), 0.0, 1.0)
-    return out / np.maximum(out.sum(1, keepdims=True), 1e-300)
 
 
 def smoothed_normals(mesh: Mesh, points: np.ndarray, *, radius_mm: float, tree: cKDTree | None = None,

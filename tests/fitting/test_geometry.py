@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facerecon.fitting.geometry import ClosestPoint, RayCaster, _closest_on_triangles, brute_force_first_hit
+from facerecon.fitting import _bvh
+from facerecon.fitting.geometry import ClosestPoint, RayCaster, brute_force_first_hit
+from facerecon.volume.mesh import Mesh
 from facerecon.volume.surfaces import choose_thresholds, isosurface, keep_largest
 
 
@@ -33,6 +35,49 @@ def test_rays_that_miss(skin):
     assert not hits.hit[0] and np.isinf(hits.distance[0]) and np.isnan(hits.points(skin)[0]).all()
 
 
+def _triangle(p, a, b, c):
+    """The compiled point-triangle kernel on one point and one triangle: (distance, v, w)."""
+    d2, v, w = _bvh._triangle(*p, a[None], (b - a)[None], (c - a)[None], 0)
+    return np.sqrt(d2), v, w
+
+
+def _brute_force(mesh, points):
+    """Distances and triangles from every point to every triangle of `mesh` (one leaf holding them all)."""
+    v, f = mesh.vertices, mesh.faces
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = len(points)
+    dist = np.empty(n)
+    leaf = (np.array([[-np.inf] * 3 + [np.inf] * 3]), np.array([-1]), np.array([0]), np.array([len(f)]), 0)
+    outputs = (np.empty(n, np.int64), np.empty((n, 2)), dist, np.empty((n, 3)), np.empty(n), np.empty(n))
+    _bvh.closest(np.ascontiguousarray(points), 0, n, *leaf, a, b - a, c - a, *outputs)
+    return dist
+
+
+def test_point_triangle_kernel_against_dense_sampling():
+    """Every Voronoi region of the triangle (face, three edges, three vertices) against a brute-force minimum over a
+    fine barycentric grid, independent of the kernel's case analysis."""
+    rng = np.random.default_rng(5)
+    s, t = np.meshgrid(np.linspace(0, 1, 401), np.linspace(0, 1, 401))
+    keep = s + t <= 1
+    s, t = s[keep], t[keep]
+    zeros = set()
+    for _ in range(300):
+        a, b, c = rng.normal(scale=10.0, size=(3, 3))
+        p = (a + b + c) / 3 + rng.normal(scale=15.0, size=3)
+        exact, v, w = _triangle(p, a, b, c)
+        assert v >= 0 and w >= 0 and v + w <= 1 + 1e-12
+        assert np.linalg.norm(a + v * (b - a) + w * (c - a) - p) == pytest.approx(exact, abs=1e-9)
+        sampled = np.linalg.norm(a + s[:, None] * (b - a) + t[:, None] * (c - a) - p, axis=1).min()
+        # The exact minimum is never above the sampled one, and the grid (spacing 1/400 of the edges) is never
+        # more than one cell's diagonal away from it.
+        edge = max(np.linalg.norm(b - a), np.linalg.norm(c - a))
+        assert exact <= sampled + 1e-9
+        assert sampled - exact <= 2 * edge / 400
+        # How many barycentric weights vanish: 0 inside the face, 1 on an edge, 2 at a vertex.
+        zeros.add(int(np.sum(np.isclose([1 - v - w, v, w], 0.0, atol=1e-12))))
+    assert zeros == {0, 1, 2}
+
+
 def test_closest_point_is_exact_and_signed(skin, small_phantom):
     rng = np.random.default_rng(2)
     idx = rng.choice(len(skin.vertices), 40, replace=False)
@@ -40,14 +85,45 @@ def test_closest_point_is_exact_and_signed(skin, small_phantom):
     offsets = rng.uniform(-4, 4, size=40)
     points = skin.vertices[idx] + offsets[:, None] * normals
     signed, closest, tri = ClosestPoint(skin).signed(points)
-    v, f = skin.vertices, skin.faces
-    for k, p in enumerate(points):
-        ref = _closest_on_triangles(np.repeat(p[None], len(f), 0), v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
-        # The distance to the chosen triangle is computed in float64; the choice itself is made in float32 about
-        # the mesh centre, so between two triangles whose distances differ by less than ~1e-5 mm either may win.
-        assert abs(signed[k]) == pytest.approx(np.linalg.norm(ref - p, axis=1).min(), abs=1e-5)
-        assert np.linalg.norm(closest[k] - p) == pytest.approx(abs(signed[k]), abs=1e-12)
+    # Brute force: every point against every triangle with the same (separately tested) kernel, as one leaf that
+    # holds all triangles. Both run in float64 and agree to rounding (1e-9 mm is ~1e5 ulps at these distances).
+    ref = _brute_force(skin, points)
+    np.testing.assert_allclose(np.abs(signed), ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(closest - points, axis=1), ref, rtol=0, atol=1e-9)
+    # The triangle returned attains that distance (it may be another one than brute force's where the closest point
+    # is a shared edge or vertex, as it is for many of these points: they sit on vertex normals).
+    on_tri = [_triangle(p, *skin.vertices[skin.faces[t]])[0] for p, t in zip(points, tri, strict=True)]
+    np.testing.assert_allclose(on_tri, ref, rtol=0, atol=1e-9)
     # Outside the skin (along the outward normal) is positive; the analytic ellipsoid agrees on the sign.
     truth = np.sign(small_phantom.skin.distance(points))
     clear = np.abs(offsets) > 0.5
     assert np.all(np.sign(signed[clear]) == truth[clear])
+
+
+def test_closest_point_on_layouts_that_deepen_the_tree():
+    """Centroids at 2^-k: every middle split peels off one triangle, so without the median fallback the tree would be
+    hundreds of levels deep (and the query's stack too small); plus many copies of one triangle (equal centroids)."""
+    k = np.arange(300, dtype=float)
+    x = 2.0**-k * 100.0
+    base = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+    vertices = np.concatenate([base, base + [0.0, 1.0, 0.0], base + [0.0, 0.0, 1.0], [[5, 5, 5], [6, 5, 5], [5, 6, 5]]])
+    n = len(x)
+    faces = np.concatenate([np.stack([np.arange(n), np.arange(n) + n, np.arange(n) + 2 * n], axis=1),
+                            np.tile([3 * n, 3 * n + 1, 3 * n + 2], (200, 1))])  # fmt: skip
+    mesh = Mesh(vertices, faces)
+    points = np.random.default_rng(3).uniform(-3, 8, size=(500, 3))
+    cp = ClosestPoint(mesh)
+    assert cp._depth < _bvh.MEDIAN_DEPTH + 2 * np.log2(len(faces)) + 2
+    np.testing.assert_allclose(cp.query(points)[0], _brute_force(mesh, points), rtol=0, atol=1e-9)
+
+
+def test_closest_point_rejects_bad_points(skin):
+    cp = ClosestPoint(skin)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\), got \(5, 2\)"):
+        cp.query(np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="finite"):
+        cp.signed(np.array([[0.0, np.nan, 0.0]]))
+    with pytest.raises(ValueError, match="at least one triangle"):
+        ClosestPoint(Mesh(np.zeros((3, 3)), np.zeros((0, 3), int)))
+    dist, closest, tri = cp.query(np.zeros((0, 3)))
+    assert dist.shape == (0,) and closest.shape == (0, 3) and tri.shape == (0,)
