@@ -6,7 +6,7 @@ runs blocks of points on all cores with threads. Numba compiles them on first us
 beside this file (``cache=True``), so later processes load it in a fraction of a second.
 
 The hierarchy splits each node at the middle of its longest centroid extent (Ericson 2005, §6.2), leaves hold up
-to 4 triangles, and the tree is stored depth-first: a node's two children are adjacent. Measured on the sample's
+to 4 triangles, and a node's two children are stored side by side, after it. Measured on the sample's
 200 000-triangle skin: 32 ms to build, against 44 ms for FCPW 1.2's fastest build, with the same query speed.
 
 References
