@@ -226,7 +226,8 @@ def _cmd_evaluate(args: argparse.Namespace, prepared=None) -> int:
         if r.get("n"):
             print(f"  {name:<9} {r['within_2_5mm_pct']:5.1f} % within 2.5 mm, "
                   f"mean signed {r['mean_signed_mm']:+6.2f} mm")  # fmt: skip
-    print(f"wrote {args.folder}/metrics.json, error_map.ply, distances.csv, report.html")
+    pdf = ", report.pdf" if (args.folder / "report.pdf").exists() else ""
+    print(f"wrote {args.folder}/metrics.json, error_map.ply, distances.csv, report.html{pdf}")
     return 0
 
 

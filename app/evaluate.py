@@ -34,9 +34,9 @@ def error_colours(signed: np.ndarray, limit: float = COLOUR_LIMIT_MM) -> np.ndar
 
 def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress | None = None,
                  prepared=None) -> dict[str, Any]:  # fmt: skip
-    """Write ``metrics.json``, ``error_map.ply``, ``distances.csv`` and ``report.html`` into the reconstruction
-    `folder`. `prepared` may pass ``(volume, surfaces)`` of the truth CT already extracted at the levels the
-    reconstruction used (the demo does), so it is not segmented again."""
+    """Write ``metrics.json``, ``error_map.ply``, ``distances.csv``, ``report.html`` and ``report.pdf`` into the
+    reconstruction `folder`. `prepared` may pass ``(volume, surfaces)`` of the truth CT already extracted at the
+    levels the reconstruction used (the demo does), so it is not segmented again."""
     t0 = time.perf_counter()
     record_path = folder / "reconstruction.json"
     if not record_path.is_file():

@@ -1,21 +1,25 @@
-"""`report.html` of `facerecon evaluate`: one self-contained page (inline CSS, SVG and base64 PNG renders) with the
-headline figures, heat maps, superimposition, mid-sagittal profile, histogram, tables and a plain-words summary."""
+"""`report.html` and `report.pdf` of `facerecon evaluate`: one self-contained page (inline CSS, SVG and base64 PNG
+renders) with the headline figures, heat maps, superimposition, mid-sagittal profile, histogram, tables and a
+plain-words summary, and the same content as an A4 PDF."""
 
 from __future__ import annotations
 
 import base64
 import html
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from facerecon import report_pdf
 from facerecon.evaluate import COLOUR_LIMIT_MM, error_colours
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, Evaluation
 from facerecon.fitting.frame import HeadFrame, head_frame
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
 from facerecon.render import BONE_RGB, SKIN_RGB, _panels, _set_view, centre_radius, png_bytes, to_pyvista
+from facerecon.report_pdf import ReportContent
 from facerecon.volume.mesh import Mesh, atomic_write_bytes
 
 TRUTH_RGB = (0.35, 0.55, 0.95)
@@ -213,8 +217,8 @@ def _regions_table(regions: dict[str, dict]) -> str:
         rows.append(f"<tr><td>{_e(name)}</td><td>{r['n']}</td><td{bad}>{r['mean_signed_mm']:+.2f}</td>"
                     f"<td>{r['mean_abs_mm']:.2f}</td><td>{r['within_2_5mm_pct']:.1f}</td>"
                     f"<td>{r['within_5mm_pct']:.1f}</td></tr>")  # fmt: skip
-    return ("<table><tr><th>region</th><th>n</th><th>mean signed (mm)</th><th>mean |d| (mm)</th>"
-            f"<th>within 2.5 mm (%)</th><th>within 5 mm (%)</th></tr>{''.join(rows)}</table>")  # fmt: skip
+    return ("<table><thead><tr><th>region</th><th>n</th><th>mean signed (mm)</th><th>mean |d| (mm)</th>"
+            f"<th>within 2.5 mm (%)</th><th>within 5 mm (%)</th></tr></thead>{''.join(rows)}</table>")  # fmt: skip
 
 
 def _landmarks_table(rows: list[dict]) -> str:
@@ -226,8 +230,8 @@ def _landmarks_table(rows: list[dict]) -> str:
         bad = diff is not None and abs(diff) > DIFF_FLAG_MM
         out.append(f'<tr{" class=bad" if bad else ""}><td>{_e(r["id"])}</td><td>{_num(r.get("table_mm"))}</td>'
                    f'<td>{_num(r.get("measured_mm"))}</td><td>{_num(diff, "+.2f")}</td></tr>')  # fmt: skip
-    return ("<table><tr><th>landmark</th><th>table depth (mm)</th><th>measured on CT (mm)</th>"
-            f"<th>table − measured (mm)</th></tr>{''.join(out)}</table>"
+    return ("<table><thead><tr><th>landmark</th><th>table depth (mm)</th><th>measured on CT (mm)</th>"
+            f"<th>table − measured (mm)</th></tr></thead>{''.join(out)}</table>"
             f'<p class="note">Highlighted: |table − measured| &gt; {DIFF_FLAG_MM:g} mm. Measured = skull landmark '
             "along its depth direction to the first true-skin hit (– = no hit within 80 mm).</p>")
 
@@ -335,65 +339,95 @@ def _figures(m: dict) -> str:
 
 def write_report(folder: Path, *, evaluation: Evaluation, recon: Mesh, truth_skin: Mesh, skull: Mesh,
                  metrics: dict, record: dict, landmarks: LandmarkSet | None = None) -> Path:  # fmt: skip
-    """Write ``folder/report.html`` (self-contained) and return its path."""
+    """Write ``folder/report.html`` (self-contained) and ``folder/report.pdf`` (the same content, A4) and return
+    the page's path. A PDF that cannot be made (Qt fails) is reported on stderr; the page is still written."""
     folder = Path(folder)
     if landmarks is None:
         landmarks = read_markups(folder / "skull_landmarks.mrk.json")
     frame = head_frame(landmarks)
     signed = evaluation.recon_signed
     t = metrics.get("truth_to_reconstruction", {})
-    heat = render_heat_maps(recon, signed)
-    sup = render_superimposition(recon, truth_skin, skull)
-    profile = profile_svg(recon, truth_skin, frame, metrics.get("face_region", {}).get("bounds_mm"))
-    title = f"facerecon evaluation — {folder.name}"
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title><style>{CSS}</style></head><body>
-<h1>{_e(title)}</h1>
+    parts = ReportContent(
+        title=f"facerecon evaluation — {folder.name}",
+        headline=f"{_num(metrics.get('within_2_5mm_pct'), '.1f')} %",
+        figures=_figures(metrics),
+        truth_headline=f"{_num(t.get('within_2_5mm_pct'), '.1f')} %",
+        truth_figures=_figures(t),
+        explain=f"""<b>Sign convention:</b> {_e(SIGN_NOTE)}. Negative numbers mean the reconstructed face lies inside
+the real face (the soft tissue is too thin there); positive numbers mean it lies outside (too thick).<br>
+<b>Direction:</b> {_e(metrics.get("direction", ""))}. The true skin → reconstruction figures measure the other way
+round (every true-skin face point to the reconstruction), signed the same way, so they catch parts of the real face
+the reconstruction misses.""",
+        limits=_e(limits_text(metrics)),
+        heat=render_heat_maps(recon, signed),
+        bar=colour_bar_svg(),
+        superimposition="Skin colour: reconstruction (50 % opaque); blue: true skin from the CT (35 % opaque); "
+        "ivory: skull.",
+        sup=render_superimposition(recon, truth_skin, skull),
+        profile=profile_svg(recon, truth_skin, frame, metrics.get("face_region", {}).get("bounds_mm")),
+        profile_note="Both surfaces cut by the mid-sagittal plane of the head frame (through the nasion, normal to "
+        "the left axis); coordinates in mm about the nasion.",
+        histogram=histogram_svg(signed, recon.vertex_areas()),
+        histogram_note="Face vertices of the reconstruction, weighted by their surface area.",
+        regions=_regions_table(metrics.get("regions", {})).replace("<table>", '<table class="data">', 1),
+        regions_note=f"Highlighted: |mean signed| &gt; {WITHIN_MM:g} mm.",
+        landmarks=_landmarks_table(metrics.get("landmarks", [])).replace("<table>", '<table class="data">', 1),
+        provenance=_provenance_table(metrics, record),
+    )
+    path = folder / "report.html"
+    atomic_write_bytes(path, [_page(parts).encode("utf-8")])
+    try:
+        report_pdf.write_pdf(folder / "report.pdf", parts)
+    except RuntimeError as exc:
+        stale = folder / "report.pdf"
+        old = stale.exists()
+        stale.unlink(missing_ok=True)  # an older PDF would contradict the new page
+        print(f"facerecon: {stale} not written: {exc}" + ("; the older one was removed" if old else ""),
+              file=sys.stderr)  # fmt: skip
+    return path
+
+
+def _page(p: ReportContent) -> str:
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{_e(p.title)}</title><style>{CSS}</style></head><body>
+<h1>{_e(p.title)}</h1>
 <p class="note">Reconstruction compared with the true skin surface of the same CT, over the face region derived from
 the skull landmarks. All distances in mm.</p>
 <div class="head">
- <div class="card"><div class="big">{_num(metrics.get("within_2_5mm_pct"), ".1f")} %</div>
-  <div>of the face within ±2.5 mm of the true skin</div>{_figures(metrics)}</div>
+ <div class="card"><div class="big">{p.headline}</div>
+  <div>of the face within ±2.5 mm of the true skin</div>{p.figures}</div>
  <div class="card"><b>true skin → reconstruction</b><br>
-  <span style="font-size:1.8em;font-weight:700">{_num(t.get("within_2_5mm_pct"), ".1f")} %</span> within ±2.5 mm
-  {_figures(t)}</div>
+  <span style="font-size:1.8em;font-weight:700">{p.truth_headline}</span> within ±2.5 mm
+  {p.truth_figures}</div>
 </div>
-<p><b>Sign convention:</b> {_e(SIGN_NOTE)}. Negative numbers mean the reconstructed face lies inside the real
-face (the soft tissue is too thin there); positive numbers mean it lies outside (too thick).<br>
-<b>Direction:</b> {_e(metrics.get("direction", ""))}. The true skin → reconstruction figures measure the other way
-round (every true-skin face point to the reconstruction), signed the same way, so they catch parts of the real face
-the reconstruction misses.</p>
+<p>{p.explain}</p>
 
 <h2>What limits this result</h2>
-<p>{_e(limits_text(metrics))}</p>
+<p>{p.limits}</p>
 
 <h2>Heat map of the signed distance</h2>
-{_img(heat, "reconstruction coloured by signed distance: front, left, oblique")}
-{colour_bar_svg()}
+{_img(p.heat, "reconstruction coloured by signed distance: front, left, oblique")}
+{p.bar}
 
 <h2>Superimposition</h2>
-{_img(sup, "translucent reconstruction over the true skin, skull inside: front and left")}
-<p class="note">Skin colour: reconstruction (50 % opaque); blue: true skin from the CT (35 % opaque); ivory: skull.</p>
+{_img(p.sup, "translucent reconstruction over the true skin, skull inside: front and left")}
+<p class="note">{p.superimposition}</p>
 
 <div class="two">
- <div><h2>Mid-sagittal profile</h2>{profile}
-  <p class="note">Both surfaces cut by the mid-sagittal plane of the head frame (through the nasion, normal to the
-  left axis); coordinates in mm about the nasion.</p></div>
- <div><h2>Distribution of the signed distance</h2>{histogram_svg(signed, recon.vertex_areas())}
-  <p class="note">Face vertices of the reconstruction, weighted by their surface area.</p></div>
+ <div><h2>Mid-sagittal profile</h2>{p.profile}
+  <p class="note">{p.profile_note}</p></div>
+ <div><h2>Distribution of the signed distance</h2>{p.histogram}
+  <p class="note">{p.histogram_note}</p></div>
 </div>
 
 <h2>Regions</h2>
-{_regions_table(metrics.get("regions", {})).replace("<table>", '<table class="data">', 1)}
-<p class="note">Highlighted: |mean signed| &gt; {WITHIN_MM:g} mm.</p>
+{p.regions}
+<p class="note">{p.regions_note}</p>
 
 <h2>Landmarks: table depth vs measured depth</h2>
-{_landmarks_table(metrics.get("landmarks", [])).replace("<table>", '<table class="data">', 1)}
+{p.landmarks}
 
 <h2>Provenance</h2>
-{_provenance_table(metrics, record)}
+{p.provenance}
 </body></html>
 """
-    path = folder / "report.html"
-    atomic_write_bytes(path, [page.encode("utf-8")])
-    return path

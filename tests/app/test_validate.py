@@ -49,6 +49,7 @@ def test_processes_one_row_per_case_and_failures_kept(cases, tmp_path, capsys):
     mean = (float(rows["caseA"]["within_2_5mm_pct"]) + float(rows["caseB"]["within_2_5mm_pct"])) / 2
     assert summary["within_2_5mm_pct"]["mean"] == pytest.approx(mean, abs=1e-3)
     assert (out / "caseA" / "report.html").is_file() and (out / "caseB" / "report.html").is_file()
+    assert (out / "caseA" / "report.pdf").is_file()
     assert (out / "caseB" / "skull_landmarks.mrk.json").is_file()
     assert "2 of 3 cases ok" in capsys.readouterr().out
 
@@ -64,6 +65,8 @@ def test_runs_on_a_dask_cluster(cases, tmp_path):
         summary = run_validate([root / "caseA.mha"], tmp_path / "dask", landmarks_dir=lm,
                                scheduler=cluster.scheduler_address)  # fmt: skip
     assert summary["ok"] == 1 and summary["parallel"].startswith("dask scheduler tcp://127.0.0.1:")
+    # The PDF's child process works from a dask worker's thread too.
+    assert (tmp_path / "dask" / "caseA" / "report.pdf").read_bytes().startswith(b"%PDF-")
 
 
 def test_bad_inputs(tmp_path, capsys):
