@@ -23,6 +23,9 @@ TARGETS = {
     "refit_build_s_max": 1.0,
     "refit_one_landmark_s_max": 0.05,
     "distance_vs_vtk_min": 3.0,
+    "evaluate_sample_s_max": 10.0,
+    "accuracy_within_2_5mm_pct_goal": 65.0,
+    "accuracy_mean_abs_mm_goal": 2.5,
     "landmarks_after_extract_s_max": 5.0,
     "landmarks_mean_error_mm_max": 3.0,
     "landmarks_max_error_mm_max": 8.0,
@@ -234,6 +237,29 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
     return seconds, info
 
 
+def bench_evaluate(repeat: int) -> tuple[dict[str, float], dict]:
+    """`evaluate` on the bundled sample reconstructed with its reference landmarks and the default table
+    (Rhine & Moore, F, normal): the time of the whole command (true skin from the CT, distances both ways, regions,
+    landmark depths, error map, report.html and report.pdf) and the accuracy it reports."""
+    from facerecon.evaluate import run_evaluate
+    from facerecon.reconstruct import ReconstructJob, run_reconstruct
+    from facerecon.resources import resource_path
+
+    sample = resource_path("samples", "vhf")
+    with tempfile.TemporaryDirectory(prefix="facerecon-bench-ev-") as tmp:
+        folder = Path(tmp) / "reconstruct"
+        run_reconstruct(ReconstructJob(sample / "vhf_head_1mm.mha", folder, sex="F",
+                                       landmarks=sample / "skull_landmarks.mrk.json", guides=sample / "guides.json"))
+        seconds, m = _median_time(lambda: run_evaluate(folder), repeat)
+    keys = ("within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm", "hausdorff_mm")
+    info = {k: m[k] for k in keys}
+    info["truth_to_reconstruction"] = {k: m["truth_to_reconstruction"][k] for k in keys}
+    info["regions"] = {name: {k: r.get(k) for k in ("n", "within_2_5mm_pct", "mean_signed_mm")}
+                       for name, r in m["regions"].items()}  # fmt: skip
+    info["table"], info["landmarks"] = "rhine1984 F normal", "the sample's reference (skull_landmarks.mrk.json)"
+    return {"evaluate_sample": seconds, "evaluate_distances_and_regions": m["timings_s"]["total"]}, info
+
+
 def find_data_dir(data_dir: str | Path | None) -> Path:
     """The shared data folder: `data_dir`, $FACERECON_DATA, or ../shared/data from here or from the checkout."""
     candidates = [Path(data_dir)] if data_dir else []
@@ -315,6 +341,9 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     print("automatic landmarks on the bundled sample ...")
     lm_seconds, lm_info = bench_landmarks(repeat)
     seconds.update(lm_seconds)
+    print("evaluate on the bundled sample ...")
+    ev_seconds, ev_info = bench_evaluate(repeat)
+    seconds.update(ev_seconds)
     result = {
         "seconds": {k: round(v, 4) for k, v in seconds.items()},
         "ratios": {k: round(v, 2) for k, v in ratios.items()},
@@ -322,6 +351,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         "counts": counts,
         "reconstruction": rec_info,
         "landmarks": lm_info,
+        "accuracy": ev_info,
         "targets": TARGETS,
         "input": str(dicom),
         "shape_kji": list(volume.hu.shape),
@@ -351,10 +381,17 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
          seconds["landmarks_after_extract"] <= TARGETS["landmarks_after_extract_s_max"]),
         ("landmarks mean <= 3 mm, max <= 8 mm", lm_info["sample"]["max_mm"] is not None
          and lm_info["sample"]["mean_mm"] <= 3.0 and lm_info["sample"]["max_mm"] <= 8.0),
+        ("evaluate_sample <= 10 s", seconds["evaluate_sample"] <= TARGETS["evaluate_sample_s_max"]),
     ]  # fmt: skip
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
+    goal = (ev_info["within_2_5mm_pct"] >= TARGETS["accuracy_within_2_5mm_pct_goal"]
+            and ev_info["mean_abs_mm"] <= TARGETS["accuracy_mean_abs_mm_goal"])  # fmt: skip
+    print(f"accuracy (evaluate; {ev_info['landmarks']}, {ev_info['table']}): {ev_info['within_2_5mm_pct']} % of the "
+          f"face within 2.5 mm, mean |d| {ev_info['mean_abs_mm']} mm, mean signed {ev_info['mean_signed_mm']} mm "
+          f"(goal >= {TARGETS['accuracy_within_2_5mm_pct_goal']:g} % and <= {TARGETS['accuracy_mean_abs_mm_goal']:g} "
+          f"mm -> {'met' if goal else 'MISSED'}; the report's 'What limits this result' says why)")  # fmt: skip
     v = rec_info["versus_true_skin"]
-    print(f"sample reconstruction vs its true skin (face regions): mean |d| {v['mean_abs_mm']} mm, "
+    print(f"sample reconstruction vs its true skin (the template's face regions): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm")  # fmt: skip
     v = rec_info["versus_true_skin_demo"]
     print(f"  as in the demo (without {DEMO_EXCLUDE}): mean |d| {v['mean_abs_mm']} mm, "
