@@ -88,8 +88,9 @@ def run_evaluate(folder: Path, *, truth: Path | None = None, progress: Progress 
                    "truth": hash_input(truth_path), "reconstruction_record": sha256_file(record_path)},  # fmt: skip
         "thresholds": surfaces.thresholds.as_dict(),
         "distance_method": ("exact point-to-triangle in float64 (bounding-volume hierarchy over every triangle); "
-                            "sign from the closest triangle's normal, or the interpolated vertex normals where the "
-                            "closest point is on an edge or vertex"),
+                            "sign from the closest triangle's normal where the closest point is inside it, from the "
+                            "angle-weighted pseudo-normal where it is on an edge or a corner (Baerentzen & Aanaes "
+                            "2005)"),
         "timings_s": {"total": round(time.perf_counter() - t0, 3)},
         "environment": environment(),
     }

@@ -107,6 +107,16 @@ def brute_force_first_hit(mesh: Mesh, origins: np.ndarray, directions: np.ndarra
     return Hits(dist, tri, bary)
 
 
+def _in_blocks(n: int, work) -> None:
+    """`work(begin, end)` over fixed blocks of `n` items, on all cores (the compiled kernels release the GIL)."""
+    starts = range(0, n, _BLOCK)
+    if len(starts) > 1:
+        with ThreadPoolExecutor(max_workers=min(len(starts), os.cpu_count() or 1)) as pool:
+            list(pool.map(lambda begin: work(begin, min(begin + _BLOCK, n)), starts))
+    elif n:
+        work(0, n)
+
+
 class ClosestPoint:
     """Exact closest points on a triangle mesh, with a robust inside/outside sign.
 
@@ -121,11 +131,15 @@ class ClosestPoint:
 
         if mesh.n_triangles == 0:
             raise ValueError("closest points need a mesh with at least one triangle")
+        if not np.isfinite(mesh.vertices).all():
+            raise ValueError("closest points need finite mesh vertices; got NaN or infinite coordinates")
         self.mesh = mesh
         self._bvh = _bvh
+        self._vertices = np.ascontiguousarray(mesh.vertices, np.float64)
+        self._faces = np.ascontiguousarray(mesh.faces, np.int64)
+        self._vertex_faces = None  # what the signs need; made at the first signed() call
         (self._box, self._child, self._first, self._count, self._depth, self._order, self._corner, self._edge1,
-         self._edge2) = _bvh.build(np.ascontiguousarray(mesh.vertices, np.float64),
-                                   np.ascontiguousarray(mesh.faces, np.int64))  # fmt: skip
+         self._edge2) = _bvh.build(self._vertices, self._faces)
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distances (N,), closest points (N, 3) and triangle ids (N,) for (N, 3) `points` (mm)."""
@@ -139,39 +153,29 @@ class ClosestPoint:
             raise ValueError("points must be finite; got NaN or infinite coordinates")
         n = len(points)
         tree = (self._box, self._child, self._first, self._count, self._depth, self._corner, self._edge1, self._edge2)
-        slot, weights, dist = np.empty(n, np.int64), np.empty((n, 2)), np.empty(n)
-        closest, along, cos = np.empty((n, 3)), np.empty(n), np.empty(n)
+        slot, feature, dist = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+        closest, along = np.empty((n, 3)), np.empty(n)
 
-        def block(begin: int) -> None:
-            self._bvh.closest(points, begin, min(begin + _BLOCK, n), *tree, slot, weights, dist, closest, along, cos)
-
-        starts = range(0, n, _BLOCK)
-        if len(starts) > 1:  # the compiled query releases the GIL: threads use every core
-            with ThreadPoolExecutor(max_workers=min(len(starts), os.cpu_count() or 1)) as pool:
-                list(pool.map(block, starts))
-        elif n:
-            block(0)
-        return dist, closest, self._order[slot], weights, along, cos
+        _in_blocks(n, lambda begin, end: self._bvh.closest(points, begin, end, *tree, slot, feature, dist, closest,
+                                                            along))  # fmt: skip
+        return dist, closest, self._order[slot], feature, along, points
 
     def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances (positive outside, along the outward normals), closest points and triangles.
 
-        Where the closest point lies on an edge or vertex, the normals of every triangle touching it are summed
-        (a pseudo-normal), so such points are classified consistently.
+        Inside a face the face's normal decides. On an edge or at a corner, where the triangles around it disagree,
+        the angle-weighted pseudo-normal does (the edge's faces' unit normals summed; a corner's weighted by their
+        angles there), which classifies every point of a closed, outward-oriented mesh correctly (Baerentzen &
+        Aanaes 2005).
         """
-        dist, closest, tri, weights, along, cos = self._query(points)
-        sign = np.sign(along)
-        ambiguous = np.flatnonzero((cos < 0.3) & (dist > 1e-9))
-        if ambiguous.size:
-            # Near an edge or a vertex the face normal can point either way; use the vertex normals interpolated
-            # at the closest point instead (they blend the normals of every triangle around that edge or vertex).
-            v, w = weights[ambiguous, 0], weights[ambiguous, 1]
-            bary = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, 1.0)
-            n = np.einsum("ij,ijk->ik", bary, self.mesh.vertex_normals(self.mesh.faces[tri[ambiguous]]))
-            offset = np.atleast_2d(np.asarray(points, np.float64))[ambiguous] - closest[ambiguous]
-            s = np.sign(np.einsum("ij,ij->i", offset, n))
-            sign[ambiguous] = np.where(s != 0, s, sign[ambiguous])
-        sign[sign == 0] = 1.0
+        dist, closest, tri, feature, along, points = self._query(points)
+        if self._vertex_faces is None:  # once per mesh: a few ms for the 200 000-triangle skin
+            self._vertex_faces = self._bvh.vertex_faces(self._faces, len(self._vertices))
+        sign = np.empty(len(dist))
+        mesh = (self._vertices, self._faces, *self._vertex_faces)
+        _in_blocks(len(dist), lambda begin, end: self._bvh.feature_signs(
+            points[begin:end], closest[begin:end], tri[begin:end], feature[begin:end], along[begin:end], *mesh,
+            sign[begin:end]))  # fmt: skip
         return sign * dist, closest, tri
 
 

@@ -52,25 +52,17 @@ class Mesh:
     def vertex_normals(self, ids: np.ndarray | None = None) -> np.ndarray:
         """Unit vertex normals: area-weighted mean of the adjacent face normals; (V, 3), or only those of the
         vertex indices `ids` (any shape, result shape ``ids.shape + (3,)``), from just the faces around them."""
-        faces, v = self.faces, self.vertices
-        if ids is None:
-            wanted, slot = np.arange(len(v)), faces.ravel()
-        else:
-            # Only the faces touching the wanted vertices, summed into one slot per wanted vertex: a few ambiguous
-            # closest points on a 200 000-triangle skin cost no whole-mesh sums.
-            ids = np.asarray(ids)
-            wanted, inverse = np.unique(ids.ravel(), return_inverse=True)
-            touch = np.zeros(len(v), bool)
-            touch[wanted] = True
+        faces = self.faces
+        if ids is not None:
+            touch = np.zeros(len(self.vertices), bool)
+            touch[np.asarray(ids).ravel()] = True
             faces = faces[touch[faces].any(axis=1)]
-            slot = np.searchsorted(wanted, faces.ravel())
-            slot[~touch[faces.ravel()]] = -1
+        v = self.vertices
         fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-        keep = slot >= 0
-        vn = np.stack([np.bincount(slot[keep], np.repeat(fn[:, k], 3)[keep], minlength=len(wanted))
-                       for k in range(3)], axis=1)  # fmt: skip
+        idx, n = faces.ravel(), len(v)
+        vn = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=n) for k in range(3)], axis=1)
         vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
-        return vn if ids is None else vn[inverse].reshape(ids.shape + (3,))
+        return vn if ids is None else vn[ids]
 
     def vertex_areas(self) -> np.ndarray:
         """(V,) one third of the area (mm²) of the triangles around each vertex; they sum to :meth:`area`."""
