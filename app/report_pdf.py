@@ -57,17 +57,26 @@ class ReportContent:
     provenance: str
 
 
-def write_pdf(path: str | Path, content: ReportContent, *, timeout_s: float = 600.0) -> Path:
+def _partial(path: Path) -> Path:
+    return path.with_name(f".{path.name}.partial")
+
+
+def write_pdf(path: str | Path, content: ReportContent, *, timeout_s: float = 120.0) -> Path:
     """Write `content` as an A4 PDF at `path` (through a temporary file) in a child process.
 
-    Raises RuntimeError with the child's own one-line reason when it fails, crashes or times out."""
+    Raises RuntimeError with the child's own one-line reason when it fails, crashes or times out (a normal run
+    takes well under a second); the temporary file is removed then."""
     path = Path(path)
     try:
         proc = subprocess.run(CHILD, input=pickle.dumps((str(path), content)), capture_output=True,
                               timeout=timeout_s, check=False)  # fmt: skip
     except subprocess.TimeoutExpired as exc:
+        _partial(path).unlink(missing_ok=True)
         raise RuntimeError(f"Qt took more than {timeout_s:g} s to lay the PDF out") from exc
+    except OSError as exc:
+        raise RuntimeError(f"the PDF process could not start ({exc})") from exc
     if proc.returncode != 0:
+        _partial(path).unlink(missing_ok=True)
         lines = proc.stderr.decode("utf-8", "replace").strip().splitlines()
         raise RuntimeError(lines[-1] if lines else f"the PDF process ended with code {proc.returncode}")
     return path
@@ -127,10 +136,12 @@ def layout_pdf(path: Path, content: ReportContent) -> Path:
     Runs Qt in this process: call it from a process's main thread (the child of :func:`write_pdf`)."""
     from PyQt6.QtCore import QMarginsF, QRectF, QSizeF, Qt, QUrl
     from PyQt6.QtGui import QAbstractTextDocumentLayout as Layout
-    from PyQt6.QtGui import QFont, QImage, QPageLayout, QPageSize, QPainter, QPdfWriter, QTextDocument
+    from PyQt6.QtGui import QFont, QFontInfo, QImage, QPageLayout, QPageSize, QPainter, QPdfWriter, QTextDocument
     from PyQt6.QtWidgets import QApplication
 
     app = QApplication.instance() or QApplication(["facerecon", "-platform", "offscreen"])  # noqa: F841 - kept alive
+    if not QFontInfo(QFont("DejaVu Sans", 8)).family():  # no font at all (only aliases): pages without any text
+        raise RuntimeError("Qt finds no fonts (on Debian: apt-get install fonts-dejavu-core)")
     images: dict[str, QImage] = {}
 
     def png(name: str, data: bytes, width: int) -> str:
@@ -154,7 +165,7 @@ def layout_pdf(path: Path, content: ReportContent) -> Path:
     doc.setDocumentMargin(0)
     doc.setPageSize(QSizeF(PAGE_WIDTH_PX, PAGE_HEIGHT_PX))  # paginated: Qt adds no margins of its own
 
-    tmp = path.with_name(f".{path.name}.partial")
+    tmp = _partial(path)
     writer = QPdfWriter(str(tmp))
     writer.setTitle(content.title)
     writer.setCreator("facerecon")

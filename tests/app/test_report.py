@@ -86,13 +86,30 @@ def test_without_a_pdf_the_page_is_still_written(evaluated, monkeypatch, capsys)
 
     assert (evaluated / "report.pdf").exists()
     before = (evaluated / "report.html").stat().st_mtime_ns
-    failing = (sys.executable, "-c", "import sys; sys.exit('Qt could not start off-screen (test)')")
+    # A child that has begun its temporary file, then fails: the temporary file must go too.
+    failing = (sys.executable, "-c", "import pathlib, pickle, sys; p = pathlib.Path(pickle.load(sys.stdin.buffer)[0]); "
+               "p.with_name('.' + p.name + '.partial').write_bytes(b'%PDF-'); "
+               "sys.exit('Qt could not start off-screen (test)')")  # fmt: skip
     monkeypatch.setattr(report_pdf, "CHILD", failing)
     assert main(["evaluate", str(evaluated)]) == 0
     out = capsys.readouterr()
-    assert not (evaluated / "report.pdf").exists()
+    assert not (evaluated / "report.pdf").exists() and not list(evaluated.glob(".*partial"))
     assert (evaluated / "report.html").stat().st_mtime_ns > before
     lines = [line for line in out.err.splitlines() if "report.pdf" in line]
     assert len(lines) == 1 and "not written: Qt could not start off-screen (test)" in lines[0]
     assert "older one was removed" in lines[0]
     assert "report.html" in out.out and "report.pdf" not in out.out
+
+
+def test_pdf_without_fonts_is_refused(tmp_path, monkeypatch):
+    """Qt without any font would write pages without text: that is an error, not a PDF."""
+    from facerecon.report_pdf import ReportContent, write_pdf
+
+    conf = tmp_path / "fonts.conf"
+    conf.write_text(f'<?xml version="1.0"?><fontconfig><dir>{tmp_path / "none"}</dir>'
+                    f"<cachedir>{tmp_path / 'cache'}</cachedir></fontconfig>")  # fmt: skip
+    monkeypatch.setenv("FONTCONFIG_FILE", str(conf))
+    content = ReportContent(*(["x"] * 7), b"", "", "", b"", *(["x"] * 8))
+    with pytest.raises(RuntimeError, match="no fonts"):
+        write_pdf(tmp_path / "r.pdf", content)
+    assert not list(tmp_path.glob("*.pdf")) and not list(tmp_path.glob(".*partial"))
