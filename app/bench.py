@@ -257,7 +257,8 @@ def bench_evaluate(repeat: int) -> tuple[dict[str, float], dict]:
     info["regions"] = {name: {k: r.get(k) for k in ("n", "within_2_5mm_pct", "mean_signed_mm")}
                        for name, r in m["regions"].items()}  # fmt: skip
     info["table"], info["landmarks"] = "rhine1984 F normal", "the sample's reference (skull_landmarks.mrk.json)"
-    return {"evaluate_sample": seconds, "evaluate_distances_and_regions": m["timings_s"]["total"]}, info
+    # evaluate's own timing (CT, true skin, distances, error map and table written) stops before the report.
+    return {"evaluate_sample": seconds, "evaluate_before_report": m["timings_s"]["total"]}, info
 
 
 def find_data_dir(data_dir: str | Path | None) -> Path:
