@@ -13,13 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from facerecon import report_pdf
 from facerecon.evaluate import COLOUR_LIMIT_MM, error_colours
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, Evaluation
 from facerecon.fitting.frame import HeadFrame, head_frame
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
 from facerecon.render import BONE_RGB, SKIN_RGB, _panels, _set_view, centre_radius, png_bytes, to_pyvista
-from facerecon.report_pdf import ReportContent
+from facerecon.report_pdf import ReportContent, write_pdf
 from facerecon.volume.mesh import Mesh, atomic_write_bytes
 
 TRUTH_RGB = (0.35, 0.55, 0.95)
@@ -377,7 +376,7 @@ the reconstruction misses.""",
     path = folder / "report.html"
     atomic_write_bytes(path, [_page(parts).encode("utf-8")])
     try:
-        report_pdf.write_pdf(folder / "report.pdf", parts)
+        write_pdf(folder / "report.pdf", parts)
     except RuntimeError as exc:
         stale = folder / "report.pdf"
         old = stale.exists()
