@@ -15,6 +15,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from facerecon.volume.mesh import atomic_write_bytes
+
 # Qt's rich-text engine knows a subset of CSS (no flex, no max-width); sizes are in points, for print.
 PRINT_CSS = """
 h1{font-size:15pt} h2{font-size:11.5pt;margin-top:12px;margin-bottom:4px}
@@ -57,33 +59,28 @@ class ReportContent:
     provenance: str
 
 
-def _partial(path: Path) -> Path:
-    return path.with_name(f".{path.name}.partial")
-
-
 def write_pdf(path: str | Path, content: ReportContent, *, timeout_s: float = 120.0) -> Path:
-    """Write `content` as an A4 PDF at `path` (through a temporary file) in a child process.
+    """Write `content` as an A4 PDF at `path` in a child process, which lays it out in memory and then writes it
+    through a temporary file and a rename.
 
     Raises RuntimeError with the child's own one-line reason when it fails, crashes or times out (a normal run
-    takes well under a second); the temporary file is removed then."""
+    takes well under a second)."""
     path = Path(path)
     try:
         proc = subprocess.run(CHILD, input=pickle.dumps((str(path), content)), capture_output=True,
                               timeout=timeout_s, check=False)  # fmt: skip
     except subprocess.TimeoutExpired as exc:
-        _partial(path).unlink(missing_ok=True)
         raise RuntimeError(f"Qt took more than {timeout_s:g} s to lay the PDF out") from exc
     except OSError as exc:
         raise RuntimeError(f"the PDF process could not start ({exc})") from exc
     if proc.returncode != 0:
-        _partial(path).unlink(missing_ok=True)
         lines = proc.stderr.decode("utf-8", "replace").strip().splitlines()
         raise RuntimeError(lines[-1] if lines else f"the PDF process ended with code {proc.returncode}")
     return path
 
 
 def _svg_image(svg: str, scale: float = 3.0):
-    """An SVG drawing rasterised on white at `scale` times its own size; returns the image and its own width."""
+    """An SVG drawing rasterised on white at `scale` times its own size."""
     from PyQt6.QtCore import QByteArray, Qt
     from PyQt6.QtGui import QImage, QPainter
     from PyQt6.QtSvg import QSvgRenderer
@@ -97,7 +94,7 @@ def _svg_image(svg: str, scale: float = 3.0):
     painter = QPainter(image)
     renderer.render(painter)
     painter.end()
-    return image, size.width()
+    return image
 
 
 def _body(content: ReportContent, png, svg) -> str:
@@ -131,10 +128,10 @@ the skull landmarks. All distances in mm.</p>
 
 
 def layout_pdf(path: Path, content: ReportContent) -> Path:
-    """Lay `content` out with Qt's rich-text engine and paint it page by page, with a footer, into `path`.
+    """Lay `content` out with Qt's rich-text engine, paint it page by page with a footer, and write it to `path`.
 
     Runs Qt in this process: call it from a process's main thread (the child of :func:`write_pdf`)."""
-    from PyQt6.QtCore import QMarginsF, QRectF, QSizeF, Qt, QUrl
+    from PyQt6.QtCore import QBuffer, QByteArray, QIODevice, QMarginsF, QRectF, QSizeF, Qt, QUrl
     from PyQt6.QtGui import QAbstractTextDocumentLayout as Layout
     from PyQt6.QtGui import QFont, QFontInfo, QImage, QPageLayout, QPageSize, QPainter, QPdfWriter, QTextDocument
     from PyQt6.QtWidgets import QApplication
@@ -152,7 +149,7 @@ def layout_pdf(path: Path, content: ReportContent) -> Path:
         return f'<img src="{name}" width="{min(width, PAGE_WIDTH_PX)}">'
 
     def svg(name: str, text: str, width: int) -> str:
-        images[name], _ = _svg_image(text)
+        images[name] = _svg_image(text)
         return f'<img src="{name}" width="{min(width, PAGE_WIDTH_PX)}">'
 
     doc = QTextDocument()
@@ -165,8 +162,10 @@ def layout_pdf(path: Path, content: ReportContent) -> Path:
     doc.setDocumentMargin(0)
     doc.setPageSize(QSizeF(PAGE_WIDTH_PX, PAGE_HEIGHT_PX))  # paginated: Qt adds no margins of its own
 
-    tmp = _partial(path)
-    writer = QPdfWriter(str(tmp))
+    data = QByteArray()
+    buffer = QBuffer(data)
+    buffer.open(QIODevice.OpenModeFlag.WriteOnly)
+    writer = QPdfWriter(buffer)
     writer.setTitle(content.title)
     writer.setCreator("facerecon")
     writer.setResolution(96)
@@ -192,11 +191,11 @@ def layout_pdf(path: Path, content: ReportContent) -> Path:
         bottom = Qt.AlignmentFlag.AlignBottom
         painter.drawText(band, int(Qt.AlignmentFlag.AlignLeft | bottom), content.title)
         painter.drawText(band, int(Qt.AlignmentFlag.AlignRight | bottom), f"page {page + 1} of {pages}")
-    if not painter.end() or not tmp.exists() or tmp.stat().st_size == 0:
-        tmp.unlink(missing_ok=True)
-        raise RuntimeError(f"Qt could not write {tmp}")
-    del painter, writer  # the file is complete once the painter has ended
-    tmp.replace(path)
+    if not painter.end() or data.isEmpty():
+        raise RuntimeError(f"Qt could not lay out {path.name}")
+    del painter, writer  # the PDF is complete once the painter has ended
+    buffer.close()
+    atomic_write_bytes(path, [bytes(data)])
     return path
 
 

@@ -51,7 +51,7 @@ def test_pdf_holds_the_same_report(evaluated):
 
     path = evaluated / "report.pdf"
     assert path.read_bytes().startswith(b"%PDF-")
-    assert not list(evaluated.glob(".*partial"))  # written through a temporary file, nothing left behind
+    assert not list(evaluated.glob(".report.pdf*"))  # written through a temporary file, nothing left behind
     metrics = json.loads((evaluated / "metrics.json").read_text(encoding="utf-8"))
     reader = PdfReader(path)
     assert 2 <= len(reader.pages) <= 8
@@ -79,21 +79,18 @@ def test_cli_mentions_report(evaluated, capsys):
 
 def test_without_a_pdf_the_page_is_still_written(evaluated, monkeypatch, capsys):
     """When Qt fails (here: a child that exits with Qt's kind of reason), evaluate still succeeds, says so in one
-    line and removes the older PDF (it would contradict the new page)."""
+    line and removes the older PDF (it would contradict the new page); nothing half-written is left."""
     import sys
 
     from facerecon import report_pdf
 
     assert (evaluated / "report.pdf").exists()
     before = (evaluated / "report.html").stat().st_mtime_ns
-    # A child that has begun its temporary file, then fails: the temporary file must go too.
-    failing = (sys.executable, "-c", "import pathlib, pickle, sys; p = pathlib.Path(pickle.load(sys.stdin.buffer)[0]); "
-               "p.with_name('.' + p.name + '.partial').write_bytes(b'%PDF-'); "
-               "sys.exit('Qt could not start off-screen (test)')")  # fmt: skip
+    failing = (sys.executable, "-c", "import sys; sys.exit('Qt could not start off-screen (test)')")
     monkeypatch.setattr(report_pdf, "CHILD", failing)
     assert main(["evaluate", str(evaluated)]) == 0
     out = capsys.readouterr()
-    assert not (evaluated / "report.pdf").exists() and not list(evaluated.glob(".*partial"))
+    assert not (evaluated / "report.pdf").exists() and not list(evaluated.glob(".report.pdf*"))
     assert (evaluated / "report.html").stat().st_mtime_ns > before
     lines = [line for line in out.err.splitlines() if "report.pdf" in line]
     assert len(lines) == 1 and "not written: Qt could not start off-screen (test)" in lines[0]
@@ -112,4 +109,4 @@ def test_pdf_without_fonts_is_refused(tmp_path, monkeypatch):
     content = ReportContent(*(["x"] * 7), b"", "", "", b"", *(["x"] * 8))
     with pytest.raises(RuntimeError, match="no fonts"):
         write_pdf(tmp_path / "r.pdf", content)
-    assert not list(tmp_path.glob("*.pdf")) and not list(tmp_path.glob(".*partial"))
+    assert not list(tmp_path.glob("*.pdf")) and not list(tmp_path.glob(".r.pdf*"))
