@@ -49,20 +49,12 @@ class Mesh:
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         return n
 
-    def vertex_normals(self, ids: np.ndarray | None = None) -> np.ndarray:
-        """Unit vertex normals: area-weighted mean of the adjacent face normals; (V, 3), or only those of the
-        vertex indices `ids` (any shape, result shape ``ids.shape + (3,)``), from just the faces around them."""
-        faces = self.faces
-        if ids is not None:
-            touch = np.zeros(len(self.vertices), bool)
-            touch[np.asarray(ids).ravel()] = True
-            faces = faces[touch[faces].any(axis=1)]
-        v = self.vertices
-        fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-        idx, n = faces.ravel(), len(v)
+    def vertex_normals(self) -> np.ndarray:
+        """(V, 3) unit vertex normals: area-weighted mean of the adjacent face normals."""
+        fn, n = self.face_normals(unit=False), len(self.vertices)
+        idx = self.faces.ravel()
         vn = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=n) for k in range(3)], axis=1)
-        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
-        return vn if ids is None else vn[ids]
+        return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
     def vertex_areas(self) -> np.ndarray:
         """(V,) one third of the area (mm²) of the triangles around each vertex; they sum to :meth:`area`."""

@@ -102,9 +102,6 @@ def test_normals_point_outwards(phantom):
     radial = (c - phantom.skin.center) / phantom.skin.axes**2  # gradient direction of the ellipsoid function
     assert np.mean(np.einsum("ij,ij->i", skin.vertex_normals(), radial) > 0) > 0.999
     assert outward_fraction(surf.skull, phantom.volume) > 0.98
-    # A few vertices' normals, from just the faces around them (any shape of ids, repeats allowed), are the same.
-    ids = np.array([[5, 17, 5], [len(c) - 1, 0, 300]])
-    np.testing.assert_allclose(skin.vertex_normals(ids), skin.vertex_normals()[ids], rtol=0, atol=1e-12)
 
 
 def test_negative_determinant_grid_still_outward():
