@@ -381,7 +381,8 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         ("landmarks_after_extract <= 5 s",
          seconds["landmarks_after_extract"] <= TARGETS["landmarks_after_extract_s_max"]),
         ("landmarks mean <= 3 mm, max <= 8 mm", lm_info["sample"]["max_mm"] is not None
-         and lm_info["sample"]["mean_mm"] <= 3.0 and lm_info["sample"]["max_mm"] <= 8.0),
+         and lm_info["sample"]["mean_mm"] <= TARGETS["landmarks_mean_error_mm_max"]
+         and lm_info["sample"]["max_mm"] <= TARGETS["landmarks_max_error_mm_max"]),
         ("evaluate_sample <= 10 s", seconds["evaluate_sample"] <= TARGETS["evaluate_sample_s_max"]),
     ]  # fmt: skip
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
