@@ -142,6 +142,7 @@ def _cmd_extract(args: argparse.Namespace, keep: dict | None = None) -> int:
 
 
 def _cmd_landmarks(args: argparse.Namespace) -> int:
+    from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
     from facerecon.landmarks import LandmarksJob, run_landmarks
     from facerecon.progress import TerminalProgress
 
@@ -153,11 +154,10 @@ def _cmd_landmarks(args: argparse.Namespace) -> int:
         progress.done()
     lms = record["landmarks"]
     defined = [n for n, v in lms.items() if v["status"] == "defined"]
-    low = [n for n in defined if lms[n]["confidence"] < 0.3]
     o = record["orientation"]
     print(f"{len(defined)} of {len(lms)} landmarks placed; undefined (not in the scan): "
           f"{', '.join(record['undefined']) or 'none'}")  # fmt: skip
-    print(f"low confidence (< 0.3, check these): {', '.join(low) or 'none'}")
+    print(f"low confidence (< {LOW_CONFIDENCE:g}, check these): {', '.join(record['low_confidence']) or 'none'}")
     print(f"head vs scanner axes: pitch {o['pitch_deg']:+.1f}, roll {o['roll_deg']:+.1f}, yaw {o['yaw_deg']:+.1f} deg "
           f"({o['anterior_from']})")  # fmt: skip
     print(f"wrote {args.out}/" + ", ".join(record["outputs"]))
@@ -187,8 +187,11 @@ def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
     stages = record["skin_skull"]
     auto = record["landmarks_file"]
     if auto.get("automatic"):
+        from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
+
         print(f"automatic landmarks: {len(auto['undefined'])} undefined ({', '.join(auto['undefined']) or 'none'}), "
-              f"{len(auto['low_confidence'])} below confidence 0.3 ({', '.join(auto['low_confidence']) or 'none'})")
+              f"{len(auto['low_confidence'])} below confidence {LOW_CONFIDENCE:g} "
+              f"({', '.join(auto['low_confidence']) or 'none'})")
     print(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
           f"table {record['table']['name']} {args.sex} {args.build}")  # fmt: skip
     for st in stages:

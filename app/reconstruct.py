@@ -96,7 +96,7 @@ def _landmark_source(job: ReconstructJob, detection) -> dict[str, Any]:
         "confidence": detection.confidence,
         "reasons": detection.reasons,
         "undefined": summary["undefined"],
-        "low_confidence": [n for n, c in detection.confidence.items() if c < 0.3 and n not in summary["undefined"]],
+        "low_confidence": summary["low_confidence"],
         "orientation": summary["orientation"],
         "registration": summary["registration"],
         "parameters": detection.info["parameters"],

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from facerecon.evaluate import COLOUR_LIMIT_MM, error_colours
+from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, Evaluation
 from facerecon.fitting.frame import HeadFrame, head_frame
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
@@ -247,7 +248,8 @@ def _provenance_table(metrics: dict, record: dict) -> str:
     if src.get("automatic"):
         low = ", ".join(src.get("low_confidence", [])) or "none"
         landmarks = (f"automatic ({_e(src.get('atlas', {}).get('version', '–'))} reference skull); undefined: "
-                     f"{_e(', '.join(src.get('undefined', [])) or 'none')}; confidence &lt; 0.3: {_e(low)}")
+                     f"{_e(', '.join(src.get('undefined', [])) or 'none')}; "
+                     f"confidence &lt; {LOW_CONFIDENCE:g}: {_e(low)}")
     else:
         landmarks = hashed(src.get("path", "–"), src.get("sha256", "–"))
     rows = [("CT input (reconstruction)", hashed(inp.get("path", "–"), inp.get("sha256", "–"))),

@@ -278,6 +278,10 @@ def _angles(frame: HeadFrame) -> dict[str, float]:
 # ---------------------------------------------------------------------------------------------------------------
 # Detection
 # ---------------------------------------------------------------------------------------------------------------
+#: Below this confidence a placed landmark is listed for the examiner to check.
+LOW_CONFIDENCE = 0.3
+
+
 @dataclass
 class Detection:
     landmarks: LandmarkSet  # the 38 catalogue skull landmarks (undefined where the anatomy is missing)
@@ -297,6 +301,8 @@ class Detection:
                           for i, n in enumerate(self.landmarks.names)},  # fmt: skip
             "undefined": [n for n, s in zip(self.landmarks.names, self.landmarks.status, strict=True)
                           if s == "undefined"],  # fmt: skip
+            "low_confidence": [n for n, s in zip(self.landmarks.names, self.landmarks.status, strict=True)
+                               if s != "undefined" and self.confidence[n] < LOW_CONFIDENCE],  # fmt: skip
             "guides": {k: [round(float(c), 3) for c in v] for k, v in self.guides.items()},
             "guide_notes": self.guide_notes,
             "orientation": self.orientation,
