@@ -54,6 +54,7 @@ from facerecon.fitting.register import (
 from facerecon.fitting.skull_atlas import CRANIUM, MANDIBLE, SkullAtlas, load_atlas
 from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
+from facerecon.volume.progress import Progress, scaled, tick
 
 __all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView"]
 
@@ -152,8 +153,13 @@ def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return rotation_about(v, float(np.degrees(np.arctan2(np.linalg.norm(v), c))))
 
 
-def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = DetectOptions()) -> Registration:
-    """Fit the reference skull to `skull` (LPS mm): part motions from a few starts, then the smooth field."""
+def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = DetectOptions(), *,
+                   progress: Progress | None = None) -> Registration:  # fmt: skip
+    """Fit the reference skull to `skull` (LPS mm): part motions from a few starts, then the smooth field.
+
+    `progress` is called within every ICP and non-rigid iteration (tens of milliseconds apart), and may raise to
+    stop the registration (the session's cancel token does).
+    """
     t0 = time.perf_counter()
     av, an = atlas.mesh.vertices, atlas.mesh.vertex_normals()
     ia = subsample(av, options.atlas_spacing_mm)
@@ -180,7 +186,7 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     # (`axes_known` false) may be upside down or back to front: the three half-turns are tried too.
     sub = slice(None, None, 3)
     coarse = cKDTree(T[sub])
-    sym = symmetry_plane(T[sub], guess_normal=(1.0, 0.0, 0.0), iterations=100)
+    sym = symmetry_plane(T[sub], guess_normal=(1.0, 0.0, 0.0), iterations=100, progress=scaled(progress, 0.0, 0.05))
     n_t = sym["normal"]
     R0 = _turn(np.array([1.0, 0.0, 0.0]), n_t)
     along = T @ n_t
@@ -190,13 +196,17 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     if not options.axes_known:
         turns += [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
     starts, families = [], []
-    for flips in turns:
+    n_starts = len(turns) * len(options.pitches_deg)
+    for f_i, flips in enumerate(turns):
         mine = []
-        for pitch in options.pitches_deg:
+        for p_i, pitch in enumerate(options.pitches_deg):
+            k = f_i * len(options.pitches_deg) + p_i
             R = rotation_about(n_t, pitch) @ R0 @ flips
             init = Similarity(scale0, R, np.median(T, 0) - scale0 * R @ np.median(C, 0))
             S, _ = similarity_icp(C[sub], Cn[sub], T[sub], Tn[sub], init=init, dst_tree=coarse, max_dist=40.0,
-                                  iterations=15, trim_pct=70.0, weights=weights[sub])  # fmt: skip
+                                  iterations=15, trim_pct=70.0, weights=weights[sub],
+                                  progress=scaled(progress, 0.05 + 0.25 * k / n_starts,
+                                                  0.05 + 0.25 * (k + 1) / n_starts))  # fmt: skip
             mine.append((_overlap(S, C[face], Cn[face], tree, Tn), S, pitch, flips.diagonal().tolist()))
         starts += mine
         # Within one orientation the pitch goes by the face: the two best starts are refined, the better wins.
@@ -204,7 +214,8 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
         refined = []
         for _, S0, pitch, flip in [m for m in mine[:2] if m[0] >= mine[0][0] - 0.05]:
             S, icp = similarity_icp(C, Cn, T, Tn, init=S0, dst_tree=tree, max_dist=10.0, iterations=30,
-                                    weights=weights)  # fmt: skip
+                                    weights=weights, progress=scaled(progress, 0.3 + 0.15 * f_i / len(turns),
+                                                                     0.3 + 0.15 * (f_i + 1) / len(turns)))  # fmt: skip
             refined.append((_overlap(S, C[face], Cn[face], tree, Tn), S, icp, pitch, flip))
         refined.sort(key=lambda r: -r[0])
         f_over, S, icp, pitch, flip = refined[0]
@@ -227,16 +238,18 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
         J0 = Similarity(1.0, Rj, hinge - Rj @ hinge).then(S)
         # The mandible keeps the cranium's scale: one skull, one size.
         J, _ = similarity_icp(M, Mn, T[sub], Tn[sub], init=J0, dst_tree=coarse, max_dist=15.0, iterations=15,
-                              scale=S.scale)  # fmt: skip
+                              scale=S.scale, progress=scaled(progress, 0.45, 0.5))  # fmt: skip
         jaws.append((_overlap(J, M, Mn, tree, Tn), J, angle))
     jaws.sort(key=lambda j: -j[0])
-    J, _ = similarity_icp(M, Mn, T, Tn, init=jaws[0][1], dst_tree=tree, max_dist=8.0, iterations=15, scale=S.scale)
+    J, _ = similarity_icp(M, Mn, T, Tn, init=jaws[0][1], dst_tree=tree, max_dist=8.0, iterations=15, scale=S.scale,
+                          progress=scaled(progress, 0.5, 0.55))  # fmt: skip
     jaw_overlap = _overlap(J, M, Mn, tree, Tn)
     rigid_points = np.where((Ap == MANDIBLE)[:, None], J.apply(A), S.apply(A))
     rigid_normals = np.where((Ap == MANDIBLE)[:, None], J.apply_vectors(An), S.apply_vectors(An))
     t_rigid = time.perf_counter() - t0
     moved, nr = nonrigid(rigid_points, rigid_normals, T, Tn, sigmas=options.sigmas_mm, max_dist=options.max_dist_mm,
-                         iterations=options.iterations, parts=Ap, dst_tree=tree)  # fmt: skip
+                         iterations=options.iterations, parts=Ap, dst_tree=tree,
+                         progress=scaled(progress, 0.55, 1.0))  # fmt: skip
     jaw_rot = J.rotation @ S.rotation.T
     info = {
         "samples": {"reference": int(len(A)), "skull": int(len(T))},
@@ -406,17 +419,19 @@ def _lowest(surf: _Surface, centre_h, half_y: float, why: str):
 
 def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, atlas: SkullAtlas | None = None,
                      options: DetectOptions = DetectOptions(),
-                     registration: Registration | None = None) -> Detection:  # fmt: skip
+                     registration: Registration | None = None,
+                     progress: Progress | None = None) -> Detection:  # fmt: skip
     """Place the catalogue's 38 skull landmarks on `skull` (LPS mm) with confidences and reasons.
 
     `field_of_view` (the CT's grid, :meth:`FieldOfView.of`) lets the detector tell anatomy that is missing from
     anatomy that is cut off by the scanned box: a landmark whose surroundings (its 15 mm on the reference, as
     registered) lie more than a quarter outside the box, or which itself lies within two voxels of its faces, is
-    undefined.
+    undefined. `progress` is called throughout the registration (see :func:`register_atlas`) and may raise to stop
+    the detection.
     """
     t0 = time.perf_counter()
     atlas = atlas or load_atlas()
-    reg = registration or register_atlas(atlas, skull, options)
+    reg = registration or register_atlas(atlas, skull, options, progress=scaled(progress, 0.0, 0.92))
     t_reg = time.perf_counter() - t0
     closest = ClosestPoint(skull)
     names = skull_landmark_ids() + [h for h in HELPERS if h in atlas.landmarks.names]
@@ -427,7 +442,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
         raise LandmarkError(
             f"automatic landmarks: the reference skull does not fit this surface (scale {fit['scale']:.2f}, "
             f"{100 * fit['overlap_3mm']:.0f} % of its cranium within 3 mm): is there a cranium in the scan, and is "
-            "the bone threshold right? Place the landmarks by hand (--landmarks)")
+            "the bone threshold right? Place the landmarks by hand (`landmarks`)")
     # Is each part there at all? A sample counts only with a partner of its own: on the part's bone, not on bone
     # the other part already covers (a missing mandible's reference would otherwise settle on the maxilla and the
     # teeth and look well fitted). Measured: 0.85-0.89 for the sample's mandible at 1-3 mm voxels, 0.88 for the
@@ -446,7 +461,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     reg.info["own_support"] = {"cranium": round(own[CRANIUM], 3), "mandible": round(own[MANDIBLE], 3)}
     if own[CRANIUM] < options.min_part_support:
         raise LandmarkError(f"automatic landmarks: no cranium found ({100 * own[CRANIUM]:.0f} % of the reference "
-                            "cranium found bone of its own); place the landmarks by hand (--landmarks)")
+                            "cranium found bone of its own); place the landmarks by hand (`landmarks`)")
     absent = {p_ for p_ in (CRANIUM, MANDIBLE) if own[p_] < options.min_part_support}
     inside = None if field_of_view is None else field_of_view.inside
     carried = {}  # every reference landmark carried into the CT, one batch per part
@@ -498,6 +513,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     margin = reg.info["start"]["orientation_margin"]
     ambiguous = margin is not None and margin < options.min_orientation_margin
     # Orientation: symmetry plane of the cranium points that found a partner, Frankfort through po and or.
+    tick(progress, 0.93, "orientation")
     t = time.perf_counter()
     cran = (reg.parts == CRANIUM) & paired
     plane = symmetry_plane(reg.moved[cran], guess_normal=reg.cranium.rotation @ np.array([1.0, 0.0, 0.0]))
@@ -536,6 +552,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
         "jaw_rotation_vs_cranium_deg": reg.info["mandible"]["rotation_vs_cranium_deg"],
     }  # fmt: skip
     t_orient = time.perf_counter() - t
+    tick(progress, 0.96, "rules and guides")
     t = time.perf_counter()
     caster = RayCaster(skull)
     if options.rules:

@@ -13,14 +13,22 @@ from typing import Any
 
 import numpy as np
 
+from facerecon.volume.errors import FaceReconError
 from facerecon.volume.mesh import Mesh
 
 from .frame import HeadFrame, head_frame
 from .geometry import ClosestPoint, RayCaster
 from .landmarks import LandmarkSet
 
+#: Colour ramp of the error map (mm): blue = too thin, white = right, red = too thick; clipped at ±limit.
+COLOUR_LIMIT_MM = 10.0
+
 REGIONS = ("forehead", "orbits", "nose", "cheeks", "mouth", "chin", "jaw")
 SIGN_NOTE = "positive = reconstruction outside the true skin (too thick), negative = inside (too thin)"
+
+
+class EvaluationError(FaceReconError, ValueError):
+    """The comparison cannot be made (e.g. the landmarks that bound the face region are undefined)."""
 
 
 def _mean(landmarks: LandmarkSet, frame: HeadFrame, names: list[str], axis: int) -> float | None:
@@ -49,7 +57,9 @@ class FaceBounds:
         def need(names: list[str], axis: int, what: str) -> float:
             v = _mean(lm, frame, names, axis)
             if v is None:
-                raise ValueError(f"the face region needs {what} ({' or '.join(names)})")
+                raise EvaluationError(f"the face region needs {what} ({' or '.join(names)}), which the skull landmarks "
+                                      "leave undefined (is that part of the skull missing from the scan?); "
+                                      "the reconstruction cannot be compared with the true skin")
             return v
 
         half = lambda a, b: abs(frame.coords(lm[a][None])[0, 0] - frame.coords(lm[b][None])[0, 0]) / 2  # noqa: E731
@@ -97,30 +107,39 @@ def cavity_mask(mesh: Mesh, *, reach_mm: float = 25.0) -> np.ndarray:
     return hits.hit & (hits.distance < reach_mm)
 
 
-def summary(signed: np.ndarray, weights: np.ndarray | None = None) -> dict[str, float]:
-    """The literature's figures for signed distances (mm); area-weighted when `weights` (mm²) are given."""
+#: The literature's headline tolerance: % of the face within this distance of the true skin.
+WITHIN_MM = 2.5
+
+
+def summary(signed: np.ndarray, weights: np.ndarray | None = None, *, decimals: bool | None = True) -> dict[str, Any]:
+    """The literature's figures for signed distances (mm); area-weighted when `weights` (mm²) are given.
+
+    The one definition of every accuracy figure facerecon reports (% within 2.5 and 5 mm, mean, RMS, percentiles,
+    Hausdorff). Rounded for records (distances to 0.001 mm, percentages to 0.01 %) unless `decimals` is None.
+    """
     if signed.size == 0:
         return {"n": 0}
     w = np.ones_like(signed) if weights is None else weights
     a = np.abs(signed)
     order = np.argsort(a)
     cw = np.cumsum(w[order]) / w.sum()
+    r = (lambda x, k: round(x, k)) if decimals else (lambda x, k: x)
 
     def pct(q: float) -> float:
         return float(a[order][min(np.searchsorted(cw, q / 100.0), len(a) - 1)])
 
     return {
         "n": int(signed.size),
-        "area_mm2": round(float(w.sum()), 1) if weights is not None else None,
-        "mean_abs_mm": round(float(np.average(a, weights=w)), 3),
-        "mean_signed_mm": round(float(np.average(signed, weights=w)), 3),
-        "rms_mm": round(float(np.sqrt(np.average(signed**2, weights=w))), 3),
-        "median_abs_mm": round(pct(50), 3),
-        "p90_abs_mm": round(pct(90), 3),
-        "p95_abs_mm": round(pct(95), 3),
-        "hausdorff_mm": round(float(a.max()), 3),
-        "within_2_5mm_pct": round(float(100 * w[a <= 2.5].sum() / w.sum()), 2),
-        "within_5mm_pct": round(float(100 * w[a <= 5.0].sum() / w.sum()), 2),
+        "area_mm2": r(float(w.sum()), 1) if weights is not None else None,
+        "mean_abs_mm": r(float(np.average(a, weights=w)), 3),
+        "mean_signed_mm": r(float(np.average(signed, weights=w)), 3),
+        "rms_mm": r(float(np.sqrt(np.average(signed**2, weights=w))), 3),
+        "median_abs_mm": r(pct(50), 3),
+        "p90_abs_mm": r(pct(90), 3),
+        "p95_abs_mm": r(pct(95), 3),
+        "hausdorff_mm": r(float(a.max()), 3),
+        "within_2_5mm_pct": r(float(100 * w[a <= WITHIN_MM].sum() / w.sum()), 2),
+        "within_5mm_pct": r(float(100 * w[a <= 5.0].sum() / w.sum()), 2),
     }
 
 
@@ -184,3 +203,12 @@ def true_depths(skull_landmarks: LandmarkSet, normals: dict[str, list[float]], t
         rows.append({"id": n, "table_mm": table, "measured_mm": None if measured is None else round(measured, 2),
                      "table_minus_measured_mm": diff})  # fmt: skip
     return rows
+
+
+def error_colours(signed: np.ndarray, limit: float = COLOUR_LIMIT_MM) -> np.ndarray:
+    """(N, 3) uint8 diverging colours for signed distances; grey where the value is NaN (outside the face)."""
+    t = np.clip(np.nan_to_num(signed, nan=0.0) / limit, -1.0, 1.0)
+    blue, white, red = np.array([33, 102, 172]), np.array([247, 247, 247]), np.array([178, 24, 43])
+    out = np.where(t[:, None] < 0, white + (blue - white) * (-t[:, None]), white + (red - white) * t[:, None])
+    out[np.isnan(signed)] = (150, 150, 150)
+    return np.rint(out).astype(np.uint8)

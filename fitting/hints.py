@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from facerecon.volume.errors import FaceReconError
+
 from ._io import read_json_object
 from .frame import HeadFrame
 
@@ -47,7 +49,7 @@ GUIDE_POINTS = ("nasal_aperture_L", "nasal_aperture_R", "nasal_spine_base", "nas
                 "upper_incisor_edge", "lower_incisor_edge")  # fmt: skip
 
 
-class GuideError(ValueError):
+class GuideError(FaceReconError, ValueError):
     """A guides file or rule choice that cannot be used."""
 
 

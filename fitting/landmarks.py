@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from facerecon.resources import resource_path
-from facerecon.volume.mesh import atomic_write_bytes
+from facerecon.volume.errors import FaceReconError
+from facerecon.volume.files import atomic_write_bytes
 
 from ._io import read_json_object
 
@@ -28,7 +29,7 @@ MARKUPS_SCHEMA = (
 STATUSES = ("defined", "undefined", "preview")
 
 
-class LandmarkError(ValueError):
+class LandmarkError(FaceReconError, ValueError):
     """A landmark file or set that cannot be used (unknown labels, bad coordinates, wrong schema)."""
 
 
@@ -150,7 +151,13 @@ class LandmarkSet:
 
 def write_markups(landmarks: LandmarkSet, path: str | Path, *, name: str = "landmarks",
                   provenance: dict[str, Any] | None = None) -> None:  # fmt: skip
-    """Write a Slicer markups JSON (schema v1.0.3) fiducial list in LPS mm, atomically.
+    """Write :func:`markups_bytes` to `path` atomically."""
+    atomic_write_bytes(path, [markups_bytes(landmarks, name=name, provenance=provenance)])
+
+
+def markups_bytes(landmarks: LandmarkSet, *, name: str = "landmarks",
+                  provenance: dict[str, Any] | None = None) -> bytes:  # fmt: skip
+    """A Slicer markups JSON (schema v1.0.3) fiducial list in LPS mm.
 
     Labels are the landmark names; undefined points get ``positionStatus: undefined`` and position [0, 0, 0]
     (Slicer's own convention). `provenance` is stored under a top-level ``facerecon`` key (the schema allows extra
@@ -195,7 +202,7 @@ def write_markups(landmarks: LandmarkSet, path: str | Path, *, name: str = "land
     }
     if provenance:
         doc["facerecon"] = provenance
-    atomic_write_bytes(path, [(json.dumps(doc, indent=2) + "\n").encode("utf-8")])
+    return (json.dumps(doc, indent=2) + "\n").encode("utf-8")
 
 
 def read_markups(path: str | Path) -> LandmarkSet:

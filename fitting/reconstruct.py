@@ -6,6 +6,7 @@ tree), so re-fitting another build or after moving one landmark costs only the w
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -14,6 +15,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from facerecon.volume.errors import FaceReconError
 from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 
@@ -29,7 +31,7 @@ from .warp import ThinPlateWarp, fit_similarity
 HINTED_SKIN_ONLY = ("al_L", "al_R", "prn", "ch_L", "ch_R")
 
 
-class ReconstructionError(ValueError):
+class ReconstructionError(FaceReconError, ValueError):
     """Inputs that cannot give a reconstruction (too few landmarks, unknown exclusions, ...)."""
 
 
@@ -90,6 +92,23 @@ class Reconstruction:
     aligned_template: Mesh | None = None
     rays: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     first_warp_skin: Mesh | None = None
+    # The pairs before the hints (landmarks and extra landmarks) and what the hints need, so a moved landmark or
+    # guide re-runs only the hints and the last warp (:func:`refit`).
+    hint_base: HintBase | None = None
+
+
+@dataclass
+class HintBase:
+    """The fit's state just before the hints (paper §4.3): its pairs, the skin-only template landmarks (aligned),
+    the skull landmarks and the head frame."""
+
+    pair_names: list[str]
+    source: np.ndarray  # (P, 3) aligned template points
+    target: np.ndarray  # (P, 3) skin targets, LPS mm
+    skin_only: list[str]
+    skin_only_source: np.ndarray  # (S, 3) aligned template positions of the skin-only landmarks
+    skull_points: dict[str, np.ndarray]
+    frame: Any  # HeadFrame
 
 
 def rewarp(result: Reconstruction, name: str, target_lps: np.ndarray) -> Mesh:
@@ -158,7 +177,7 @@ def check_exclusions(exclude: tuple[str, ...]) -> None:
     catalogue = load_catalogue()
     unknown = [e for e in exclude if e not in catalogue and e not in {c.base for c in catalogue.values()}]
     if unknown:
-        raise ReconstructionError(f"--exclude names unknown landmarks: {', '.join(unknown)}")
+        raise ReconstructionError(f"`exclude` names unknown landmarks: {', '.join(unknown)}")
 
 
 def reconstruct(
@@ -196,7 +215,8 @@ def reconstruct(
         ids.append(i)
     unknown_dirs = [k for k in options.direction_overrides if k not in ids]
     if unknown_dirs:
-        raise ReconstructionError(f"--direction names landmarks not used in this fit: {', '.join(unknown_dirs)}")
+        raise ReconstructionError(f"`direction_overrides` names landmarks not used in this fit: "
+                                  f"{', '.join(unknown_dirs)}")
     if len(ids) < 4:
         raise ReconstructionError(f"only {len(ids)} usable skull landmarks ({', '.join(ids)}); at least 4 are needed")
 
@@ -273,24 +293,10 @@ def reconstruct(
 
     # Hints (paper §4.3), then the refining warp.
     t = time.perf_counter()
-    targets = dict(zip(pair_names, dst, strict=True))
-    current_skin_only = dict(zip(skin_only, warp(p_skin_only), strict=True))
-    hint_report: list[dict[str, Any]] = []
+    hint_base = HintBase(list(pair_names), src, dst, skin_only, p_skin_only, dict(zip(ids, s, strict=True)), frame)
+    src, dst, pair_names, warp, skin, hint_report, skin_targets = _hints_and_targets(hint_base, base, guides,
+                                                                                    options.hints, warp, skin)
     if options.hints is not None and guides is not None:
-        moved, hint_report = apply_hints({**targets, **current_skin_only}, dict(zip(ids, s, strict=True)), guides,
-                                         frame, options.hints)  # fmt: skip
-        src_list, dst_list, names = list(src), list(dst), list(pair_names)
-        for name, point in moved.items():
-            if name in names:
-                dst_list[names.index(name)] = point
-            else:
-                src_list.append(p_skin_only[skin_only.index(name)])
-                dst_list.append(point)
-                names.append(name)
-        src, dst, pair_names = np.array(src_list), np.array(dst_list), names
-        if moved:
-            warp = ThinPlateWarp(src, dst, names=pair_names)
-            skin = Mesh(warp(base.vertices), base.faces)
         stages.append({"stage": "hints", "pairs": len(pair_names),
                        **skin_skull_check(ctx, skin, clearance_mm=options.clearance_mm, region=template.region,
                                           region_names=template.region_names)})  # fmt: skip
@@ -298,16 +304,6 @@ def reconstruct(
         notes.append("hints: no guides given; the nose and mouth keep the template's proportions")
     timings["hints"] = time.perf_counter() - t
 
-    final_targets = dict(zip(pair_names, dst, strict=True))
-    skin_names = [n for n in pair_names if not n.startswith("x_")]
-    for n in skin_only:
-        if n not in final_targets:
-            final_targets[n] = warp(p_skin_only[skin_only.index(n)][None])[0]
-            skin_names.append(n)
-    skin_targets = LandmarkSet(skin_names, np.array([final_targets[n] for n in skin_names]),
-                               ["defined"] * len(skin_names),
-                               ["target" if n in pair_names else "warped template landmark (unconstrained)"
-                                for n in skin_names])  # fmt: skip
     timings["total"] = time.perf_counter() - t0
     extra_info["pairs_total"] = len(pair_names)
     extra_info["similarity"] = {"scale": round(sim.scale, 5), "rotation": sim.rotation.round(6).tolist(),
@@ -316,4 +312,90 @@ def reconstruct(
                                 "superior": frame.superior.round(5).tolist()}  # fmt: skip
     return Reconstruction(skin, landmarks.subset(ids), skin_targets, depths, extra_info, hint_report, stages, notes,
                           {k: round(v, 4) for k, v in timings.items()}, list(pair_names), src, dst, base, rays,
-                          first_skin)  # fmt: skip
+                          first_skin, hint_base)  # fmt: skip
+
+
+def _hints_and_targets(hb: HintBase, base: Mesh, guides: Guides | None, hints: HintOptions | None,
+                       warp: ThinPlateWarp, skin: Mesh):  # fmt: skip
+    """The hints on the pairs of `hb` and the last warp; `warp`/`skin` are the pre-hint warp and its skin (kept
+    when no hint moves anything). Returns the final pairs, warp, skin, the hint report and the skin targets."""
+    src, dst, pair_names = hb.source, hb.target, list(hb.pair_names)
+    targets = dict(zip(pair_names, dst, strict=True))
+    current_skin_only = dict(zip(hb.skin_only, warp(hb.skin_only_source), strict=True))
+    hint_report: list[dict[str, Any]] = []
+    if hints is not None and guides is not None:
+        moved, hint_report = apply_hints({**targets, **current_skin_only}, hb.skull_points, guides, hb.frame, hints)
+        src_list, dst_list, names = list(src), list(dst), list(pair_names)
+        for name, point in moved.items():
+            if name in names:
+                dst_list[names.index(name)] = point
+            else:
+                src_list.append(hb.skin_only_source[hb.skin_only.index(name)])
+                dst_list.append(point)
+                names.append(name)
+        src, dst, pair_names = np.array(src_list), np.array(dst_list), names
+        if moved:
+            warp = ThinPlateWarp(src, dst, names=pair_names)
+            skin = Mesh(warp(base.vertices), base.faces)
+    final_targets = dict(zip(pair_names, dst, strict=True))
+    skin_names = [n for n in pair_names if not n.startswith("x_")]
+    missing = [n for n in hb.skin_only if n not in final_targets]
+    if missing:
+        final_targets.update(zip(missing, warp(hb.skin_only_source[[hb.skin_only.index(n) for n in missing]]),
+                                 strict=True))  # fmt: skip
+        skin_names += missing
+    skin_targets = LandmarkSet(skin_names, np.array([final_targets[n] for n in skin_names]),
+                               ["defined"] * len(skin_names),
+                               ["target" if n in pair_names else "warped template landmark (unconstrained)"
+                                for n in skin_names])  # fmt: skip
+    return src, dst, pair_names, warp, skin, hint_report, skin_targets
+
+
+def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions = ReconstructOptions(),
+          guides: Guides | None = None, *, landmark: str | None = None,
+          skull_point_lps: np.ndarray | None = None) -> Reconstruction:  # fmt: skip
+    """The reconstruction after one skull landmark moved to `skull_point_lps`, or after the `guides` changed,
+    in tens of milliseconds: the moved landmark gets its skin target again (its table depth along the skull normal
+    at the new point, or its overridden direction), then the hints and the last warp are redone. The similarity
+    alignment, the extra landmarks and their skin partners are those of the full fit (they change little for one
+    landmark); a full :func:`reconstruct` redoes them.
+
+    Raises
+    ------
+    ReconstructionError
+        `result` keeps no pre-hint state, or `landmark` is not one of its landmarks.
+    """
+    hb = result.hint_base
+    if hb is None or result.aligned_template is None:
+        raise ReconstructionError("this reconstruction keeps no warp pairs to re-fit")
+    depths = dict(result.depths)
+    skull_landmarks = result.skull_landmarks
+    target = hb.target.copy()
+    skull_points = dict(hb.skull_points)
+    if landmark is not None:
+        if landmark not in hb.pair_names or landmark not in depths:
+            raise ReconstructionError(f"{landmark!r} is not one of this fit's skull landmarks")
+        point = np.asarray(skull_point_lps, float).reshape(3)
+        if not np.all(np.isfinite(point)):
+            raise ReconstructionError(f"{landmark!r}: the new skull point must be 3 finite numbers, got {point}")
+        if landmark in options.direction_overrides:
+            v = np.asarray(options.direction_overrides[landmark], float)
+            normal = v / np.linalg.norm(v)
+        else:
+            normal = ctx.normals_at(point[None], options.normal_radius_mm)[0]
+        d = float(depths[landmark]["depth_mm"])
+        target[hb.pair_names.index(landmark)] = point + d * normal
+        depths[landmark] = {**depths[landmark], "normal": normal.round(5).tolist()}
+        skull_points[landmark] = point
+        skull_landmarks = skull_landmarks.with_point(landmark, point)
+    hb = HintBase(list(hb.pair_names), hb.source, target, hb.skin_only, hb.skin_only_source, skull_points, hb.frame)
+    warp = ThinPlateWarp(hb.source, hb.target, names=hb.pair_names)
+    skin = Mesh(warp(result.aligned_template.vertices), result.aligned_template.faces)
+    src, dst, names, warp, skin, hint_report, skin_targets = _hints_and_targets(hb, result.aligned_template, guides,
+                                                                               options.hints, warp, skin)
+    what = f"skull landmark {landmark} moved" if landmark is not None else "guides changed"
+    note = (f"refitted after: {what} (hints and last warp redone; similarity, extra landmarks and the skin-skull "
+            "figures are those of the last full fit)")  # fmt: skip
+    return dataclasses.replace(result, mesh=skin, skull_landmarks=skull_landmarks, skin_targets=skin_targets,
+                               depths=depths, hints=hint_report, notes=[*result.notes, note], pair_names=names,
+                               pairs_source=src, pairs_target=dst, hint_base=hb)  # fmt: skip

@@ -14,46 +14,11 @@ by trimming the correspondences, not by cleaning the meshes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 from scipy.spatial import cKDTree
 
-
-@dataclass
-class Similarity:
-    """x -> scale * R @ x + t."""
-
-    scale: float = 1.0
-    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
-    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        return self.scale * np.atleast_2d(points) @ self.rotation.T + self.translation
-
-    def apply_vectors(self, vectors: np.ndarray) -> np.ndarray:
-        return np.atleast_2d(vectors) @ self.rotation.T
-
-    def then(self, other: Similarity) -> Similarity:
-        """`other` after `self`."""
-        return Similarity(other.scale * self.scale, other.rotation @ self.rotation,
-                          other.scale * other.rotation @ self.translation + other.translation)  # fmt: skip
-
-
-def _procrustes(a: np.ndarray, b: np.ndarray, w: np.ndarray, *, scale: bool | float) -> Similarity:
-    """Weighted least-squares similarity (Umeyama 1991) taking `a` onto `b`; `scale` True fits the scale, False
-    keeps 1, a number keeps that scale (a rigid motion of an already scaled part)."""
-    w = w / w.sum()
-    ca, cb = w @ a, w @ b
-    da, db = a - ca, b - cb
-    u, s, vt = np.linalg.svd((da * w[:, None]).T @ db)
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    rot = vt.T @ d @ u.T
-    if scale is True:
-        k = float(np.trace(np.diag(s) @ d) / (w @ (da**2).sum(1)))
-    else:
-        k = 1.0 if scale is False else float(scale)
-    return Similarity(k, rot, cb - k * rot @ ca)
+from facerecon.volume.affine import Similarity, fit_similarity
+from facerecon.volume.progress import Progress, tick
 
 
 def rotation_about(axis: np.ndarray, degrees: float) -> np.ndarray:
@@ -64,7 +29,7 @@ def rotation_about(axis: np.ndarray, degrees: float) -> np.ndarray:
 
 
 def symmetry_plane(points: np.ndarray, *, guess_normal=(1.0, 0.0, 0.0), iterations: int = 200,
-                   trim_pct: float = 85.0) -> dict:  # fmt: skip
+                   trim_pct: float = 85.0, progress: Progress | None = None) -> dict:  # fmt: skip
     """Symmetry plane ``n . x = d`` of a point cloud by mirror ICP.
 
     The points are reflected in the plane through their median with normal `guess_normal`, then a rigid motion is
@@ -79,10 +44,11 @@ def symmetry_plane(points: np.ndarray, *, guess_normal=(1.0, 0.0, 0.0), iteratio
     dist = keep = None
     it = 0
     for it in range(iterations):  # noqa: B007 - reported
+        tick(progress, it / iterations, "symmetry plane")
         moved = points @ A.T + b
         dist, idx = tree.query(moved)
         keep = dist <= np.percentile(dist, trim_pct)
-        step = _procrustes(moved[keep], points[idx[keep]], np.ones(int(keep.sum())), scale=False)
+        step = fit_similarity(moved[keep], points[idx[keep]], scale=False)
         A, b = step.rotation @ A, step.rotation @ b + step.translation
         if np.abs(step.rotation - np.eye(3)).max() < 1e-7 and np.abs(step.translation).max() < 1e-5:
             break
@@ -105,7 +71,8 @@ def _pairs(src, src_n, tree, dst, dst_n, max_dist, min_cos):
 def similarity_icp(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndarray, *,
                    init: Similarity, iterations: int = 60, max_dist: float = 20.0, trim_pct: float = 80.0,
                    min_cos: float = 0.3, scale: bool | float = True, weights: np.ndarray | None = None,
-                   dst_tree: cKDTree | None = None) -> tuple[Similarity, dict]:  # fmt: skip
+                   dst_tree: cKDTree | None = None,
+                   progress: Progress | None = None) -> tuple[Similarity, dict]:  # fmt: skip
     """Trimmed two-way similarity ICP of `src` onto `dst`, starting from `init`.
 
     Each step pairs every source point with its closest target point and every target point with its closest source
@@ -114,12 +81,14 @@ def similarity_icp(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: n
     `overlap` is the fraction of source points with a target within `max_dist` / 4; `residual_mm` is None when
     too few pairs were found. `scale`: True fits it, False keeps 1, a number keeps that. `weights` (one per source
     point; a target point's pair takes its partner's) lets a small region count as much as a large one.
+    `progress` is called once per iteration (and may raise to stop the fit: the session's cancel does).
     """
     dst_tree = dst_tree or cKDTree(dst)
     w_src = np.ones(len(src)) if weights is None else np.asarray(weights, float)
     T = init
     res = np.inf
-    for _ in range(iterations):
+    for it in range(iterations):
+        tick(progress, it / iterations, "similarity ICP")
         moved, moved_n = T.apply(src), T.apply_vectors(src_n)
         ok_f, idx_f, d_f = _pairs(moved, moved_n, dst_tree, dst, dst_n, max_dist, min_cos)
         src_tree = cKDTree(moved)
@@ -131,7 +100,7 @@ def similarity_icp(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: n
         if len(d) < 20:
             break
         keep = d <= np.percentile(d, trim_pct)
-        new = _procrustes(a[keep], b[keep], w[keep], scale=scale)
+        new = fit_similarity(a[keep], b[keep], w[keep], scale=scale)
         change = np.abs(new.apply(src[:200]) - T.apply(src[:200])).max()
         T = new
         res = float(d[keep].mean())
@@ -145,7 +114,7 @@ def similarity_icp(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: n
 def nonrigid(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndarray, *,
              sigmas=(30.0, 18.0, 10.0), iterations: int = 15, max_dist=(16.0, 10.0, 6.0),
              min_cos: float = 0.5, parts: np.ndarray | None = None,
-             dst_tree: cKDTree | None = None) -> tuple[np.ndarray, dict]:  # fmt: skip
+             dst_tree: cKDTree | None = None, progress: Progress | None = None) -> tuple[np.ndarray, dict]:  # fmt: skip
     """Smoothly deform the points `src` (unit normals `src_n`) onto the surface sampled by `dst`.
 
     Coarse to fine over Gaussian widths `sigmas` (mm): each iteration pairs source and target points both ways
@@ -155,16 +124,17 @@ def nonrigid(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndar
     carried by its paired neighbours or, with none within a few sigma, stays. Returns ``(moved, info)`` with the
     per-point distance to the closest target point after the fit (`residual_mm`) and the per-level iterations.
     `parts` (one integer label per source point) keeps the field of each part to itself: the mandible's
-    displacement is not averaged with the maxilla's across the teeth.
+    displacement is not averaged with the maxilla's across the teeth. `progress` is called once per iteration.
     """
     parts = np.zeros(len(src), dtype=int) if parts is None else np.asarray(parts)
     dst_tree = dst_tree or cKDTree(dst)
     cur = src.copy()
     normals = src_n.copy()
     levels = []
-    for sigma, md in zip(sigmas, max_dist, strict=True):
+    for level, (sigma, md) in enumerate(zip(sigmas, max_dist, strict=True)):
         it = 0
         for it in range(iterations):  # noqa: B007 - reported
+            tick(progress, (level + it / iterations) / len(sigmas), f"non-rigid fit, {sigma:g} mm")
             target, has = _residuals(cur, normals, dst, dst_n, dst_tree, md, min_cos)
             if has.sum() < 10:
                 break

@@ -22,6 +22,7 @@ import numpy as np
 
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
 from facerecon.resources import resource_path
+from facerecon.volume.errors import FaceReconError
 from facerecon.volume.mesh import Mesh
 
 __all__ = ["SkullAtlas", "AtlasError", "load_atlas", "CRANIUM", "MANDIBLE", "MANDIBLE_LANDMARKS"]
@@ -33,7 +34,7 @@ MANDIBLE_LANDMARKS = frozenset({"id", "b", "pog", "me", "go_L", "go_R", "ol_L", 
 MANDIBLE_GUIDES = frozenset({"lower_cej", "lower_incisor_edge"})
 
 
-class AtlasError(ValueError):
+class AtlasError(FaceReconError, ValueError):
     """A skull-atlas folder that is incomplete or inconsistent."""
 
 

@@ -14,13 +14,14 @@ from pathlib import Path
 from typing import Any
 
 from facerecon.resources import resource_path
+from facerecon.volume.errors import FaceReconError
 
 SEXES = ("F", "M")
 BUILDS = ("slender", "normal", "obese")
 SHIPPED = {"rhine1984": "rhine_moore_1984.csv"}
 
 
-class TableError(ValueError):
+class TableError(FaceReconError, ValueError):
     """A tissue-depth table that cannot be used, or a landmark it has no value for."""
 
 
@@ -62,7 +63,7 @@ class DepthTable:
         raise TableError(
             f"tissue-depth table {self.name!r} has no {column} value for landmark {landmark_id!r}"
             + ("" if allow_fallback else " (fallbacks disabled)")
-            + "; exclude it with --exclude or use a table that has it"
+            + "; exclude it (`exclude`) or use a table that has it"
         )
 
     def describe(self) -> dict[str, Any]:
@@ -154,7 +155,8 @@ def load_table(name: str = "rhine1984", *, csv_path: str | Path | None = None) -
         table = _parse(Path(csv_path), Path(csv_path).stem)
     else:
         if name not in SHIPPED:
-            raise TableError(f"unknown table {name!r}; shipped tables: {', '.join(SHIPPED)} (or pass --table-csv)")
+            raise TableError(f"unknown table {name!r}; shipped tables: {', '.join(SHIPPED)} "
+                             "(or give your own CSV, `table_csv`)")
         table = _parse(resource_path("tables", SHIPPED[name]), name)
     table.fallbacks = _fallbacks()
     return table

@@ -30,6 +30,7 @@ import numpy as np
 
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
 from facerecon.resources import resource_path
+from facerecon.volume.errors import FaceReconError
 from facerecon.volume.mesh import Mesh
 
 __all__ = ["Template", "TemplateError", "load_template"]
@@ -37,7 +38,7 @@ __all__ = ["Template", "TemplateError", "load_template"]
 _ARRAYS = ("vertices_lps", "faces", "uv", "face_uv", "region", "ict_index", "mirror_index")
 
 
-class TemplateError(ValueError):
+class TemplateError(FaceReconError, ValueError):
     """A template folder that is incomplete or inconsistent (missing file, wrong shapes, unknown version)."""
 
 

@@ -15,14 +15,15 @@ Umeyama S. Least-squares estimation of transformation parameters between two poi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy import linalg
 from scipy.spatial.distance import cdist
 
+from facerecon.volume.affine import Similarity, fit_similarity  # noqa: F401 - the warp's pre-alignment
+from facerecon.volume.errors import FaceReconError
 
-class WarpError(ValueError):
+
+class WarpError(FaceReconError, ValueError):
     """Landmarks that cannot define a warp (too few, coplanar, coincident, non-finite)."""
 
 
@@ -49,33 +50,6 @@ def _check_pairs(source: np.ndarray, target: np.ndarray, names: list[str] | None
         label = (f"{names[i]!r} and {names[j]!r}" if names else f"#{i} and #{j}")
         raise WarpError(f"source landmarks {label} coincide ({d[i, j]:.2e} mm apart); the RBF system is singular")
     return source, target
-
-
-@dataclass(frozen=True)
-class Similarity:
-    """p ↦ scale · R p + t."""
-
-    rotation: np.ndarray
-    scale: float
-    translation: np.ndarray
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        return self.scale * np.asarray(points, float) @ self.rotation.T + self.translation
-
-
-def fit_similarity(source: np.ndarray, target: np.ndarray) -> Similarity:
-    """Least-squares rotation, uniform scale and translation taking `source` to `target` (Umeyama 1991)."""
-    source, target = np.asarray(source, float), np.asarray(target, float)
-    ms, mt = source.mean(0), target.mean(0)
-    a, b = source - ms, target - mt
-    u, sig, vt = np.linalg.svd(b.T @ a / len(a))
-    d = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        d[2, 2] = -1.0
-    rot = u @ d @ vt
-    var = (a**2).sum() / len(a)
-    scale = float(np.trace(np.diag(sig) @ d) / var)
-    return Similarity(rot, scale, mt - scale * rot @ ms)
 
 
 class ThinPlateWarp:

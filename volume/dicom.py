@@ -36,8 +36,8 @@ from pydicom.uid import (
 from pydicom.valuerep import format_number_as_ds
 
 from .errors import MissingExtraError, VolumeError
-from .io import Progress
 from .model import Volume
+from .progress import Progress
 
 __all__ = ["read_dicom_series", "write_dicom_series"]
 
@@ -388,14 +388,14 @@ def _choose_series(folder: Path, scan: _Scan, series_uid: str | None, notes: lis
         raise VolumeError(
             folder,
             f"no CT series: the image series here have modality {modalities}, not CT ({found}); "
-            "--series cannot override the modality, as only CT gives the HU the thresholds need",
+            "`series_uid` cannot override the modality, as only CT gives the HU the thresholds need",
         )
     chosen = ct[0]
     ties = [s for s in ct[1:] if len(s.frames) == len(chosen.frames)]
     if ties:
         notes.append(
             f"{len(ties) + 1} CT series have {len(chosen.frames)} slices each; loaded {chosen.uid} (first by "
-            f"file name); choose another with --series: " + "; ".join(_describe_series(s) for s in ties)
+            f"file name); choose another by its UID (`series_uid`): " + "; ".join(_describe_series(s) for s in ties)
         )
     return chosen
 
@@ -432,7 +432,7 @@ def _check_consistent(frames: list[_Frame]) -> None:
             raise VolumeError(
                 f.path,
                 f"mixed series: {f.label} has {f.rows}x{f.cols} pixels (rows x columns) but {ref.label} has "
-                f"{ref.rows}x{ref.cols}; split the series or pick one with --series",
+                f"{ref.rows}x{ref.cols}; split the series or pick one by its UID (`series_uid`)",
             )
         if not np.allclose(f.pixel_spacing, ref.pixel_spacing, rtol=1e-4, atol=1e-6):
             raise VolumeError(

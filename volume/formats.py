@@ -19,12 +19,10 @@ References
 from __future__ import annotations
 
 import bz2
-import contextlib
 import gzip
 import math
 import os
 import re
-import tempfile
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -34,6 +32,7 @@ from typing import IO, Any
 import numpy as np
 
 from .errors import VolumeError
+from .files import atomic_path
 from .model import Volume
 
 __all__ = ["read_metaimage", "read_nrrd", "read_nifti", "write_metaimage", "write_nrrd", "write_nifti"]
@@ -48,9 +47,6 @@ _COMPRESS_LEVEL = 2  # ITK's MetaImageIO default: most of the gain of level 6 at
 _ORTHO_TOL = (
     1e-4  # largest |cos| between voxel axes accepted as "perpendicular" (the Volume model's own tolerance)
 )
-
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1064,26 +1060,6 @@ def read_nifti(path: str | Path) -> Volume:
 # ----------------------------------------------------------------------------------------------------
 # Writers
 # ----------------------------------------------------------------------------------------------------
-@contextlib.contextmanager
-def _atomic(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
-    """Yield a temporary path next to `path`; rename it onto `path` on success, delete it on failure."""
-    try:
-        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    except OSError as exc:
-        raise VolumeError(path, f"cannot write: {exc.strerror or exc}") from None
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException as exc:
-        tmp.unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise VolumeError(path, f"cannot write: {exc.strerror or exc}") from None
-        raise
-
-
 def _check_volume(volume: Volume, path: str | Path, suffixes: tuple[str, ...]) -> tuple[Path, np.ndarray]:
     if not isinstance(volume, Volume):
         raise TypeError(f"`volume` must be a Volume, got {type(volume).__name__}")
@@ -1187,13 +1163,13 @@ def write_metaimage(volume: Volume, path: str | Path, *, compress: bool = True) 
             fh.write(part)
 
     if local:
-        with _atomic(path) as tmp, tmp.open("wb") as fh:
+        with atomic_path(path) as tmp, tmp.open("wb") as fh:
             fh.write(header)
             payload(fh)
     else:
-        with _atomic(path.with_name(data_name)) as tmp, tmp.open("wb") as fh:
+        with atomic_path(path.with_name(data_name)) as tmp, tmp.open("wb") as fh:
             payload(fh)
-        with _atomic(path) as tmp:
+        with atomic_path(path) as tmp:
             tmp.write_bytes(header)
     return path
 
@@ -1262,13 +1238,13 @@ def write_nrrd(volume: Volume, path: str | Path, *, encoding: str = "gzip") -> P
                 fh.write(chunk)
 
     if data_name is None:
-        with _atomic(path) as tmp, tmp.open("wb") as fh:
+        with atomic_path(path) as tmp, tmp.open("wb") as fh:
             fh.write(header + b"\n")
             payload(fh)
     else:
-        with _atomic(path.with_name(data_name)) as tmp, tmp.open("wb") as fh:
+        with atomic_path(path.with_name(data_name)) as tmp, tmp.open("wb") as fh:
             payload(fh)
-        with _atomic(path) as tmp:
+        with atomic_path(path) as tmp:
             tmp.write_bytes(header)
     return path
 
@@ -1310,7 +1286,7 @@ def write_nifti(volume: Volume, path: str | Path) -> Path:
         b", HU" if volume.is_hu else b", scanner units"
     )
     suffix = ".nii.gz" if path.name.lower().endswith(".gz") else ".nii"
-    with _atomic(path, suffix=suffix) as tmp:
+    with atomic_path(path, suffix=suffix) as tmp:
         try:
             nib.save(img, str(tmp))
         except OSError:

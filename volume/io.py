@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 
 from .errors import VolumeError
 from .model import Volume
-
-Progress = Callable[[float, str], None]
-"""Progress callback: fraction done in [0, 1] and a short message."""
+from .progress import Progress
 
 _SUFFIXES = {
     ".mha": "metaimage",
@@ -81,7 +78,7 @@ def load_volume(path: str | Path, *, series_uid: str | None = None, progress: Pr
         folder = path if path.is_dir() else path.parent
         return read_dicom_series(folder, series_uid=series_uid, progress=progress)
     if series_uid is not None:
-        raise VolumeError(path, "--series applies to DICOM folders only")
+        raise VolumeError(path, "`series_uid` applies to DICOM folders only")
     from . import formats
 
     reader = {"metaimage": formats.read_metaimage, "nrrd": formats.read_nrrd, "nifti": formats.read_nifti}[fmt]

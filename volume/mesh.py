@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,6 +11,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from .errors import VolumeError
+from .files import atomic_write_bytes
 
 
 @dataclass(eq=False)
@@ -99,42 +98,28 @@ _PLY_TYPES = {
 }  # fmt: skip
 
 
-def _default_mode() -> int:
-    """The permission bits a plainly created file gets here (0666 less the umask); mkstemp would give 0600."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
+def write_ply(mesh: Mesh, path: str | Path, **options: Any) -> None:
+    """Write :func:`ply_bytes` of `mesh` to `path` atomically (temporary file, then rename)."""
+    atomic_write_bytes(path, ply_bytes(mesh, **options))
 
 
-def atomic_write_bytes(path: str | Path, chunks: list[bytes]) -> None:
-    """Write `chunks` to `path` through a temporary file in the same folder and an atomic rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    try:
-        os.fchmod(fd, _default_mode())
-        with os.fdopen(fd, "wb") as fh:
-            for chunk in chunks:
-                fh.write(chunk)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_ply(
+def ply_bytes(
     mesh: Mesh,
-    path: str | Path,
     *,
     comments: list[str] | tuple[str, ...] = (),
     vertex_scalars: dict[str, np.ndarray] | None = None,
     vertex_colors: np.ndarray | None = None,
-) -> None:
-    """Write a binary little-endian PLY with float32 positions and normals (LPS mm, stated in a comment).
+    double: bool = False,
+) -> list[bytes]:
+    """A binary little-endian PLY with float32 positions and normals (LPS mm, stated in a comment), as chunks.
 
     `vertex_scalars` adds float32 per-vertex properties; `vertex_colors` a (V, 3) uint8 ``red green blue``.
+    `double` writes the positions as float64 (``property double x``), so the mesh reads back exactly (a case
+    folder does this; MeshLab, VTK and 3D Slicer read both).
     """
     normals = mesh.vertex_normals().astype(np.float32)
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    pos = "<f8" if double else "<f4"
+    fields = [("x", pos), ("y", pos), ("z", pos), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     scalars = dict(vertex_scalars or {})
     fields += [(name, "<f4") for name in scalars]
     if vertex_colors is not None:
@@ -151,13 +136,14 @@ def write_ply(
     face = np.empty(mesh.n_triangles, dtype=[("n", "u1"), ("idx", "<i4", (3,))])
     face["n"] = 3
     face["idx"] = mesh.faces
+    ply_type = {"u1": "uchar", "<f4": "float", "<f8": "double"}
     lines = ["ply", "format binary_little_endian 1.0", "comment frame LPS, units mm"]
     lines += [f"comment {c}".replace("\n", " ") for c in comments]
     lines.append(f"element vertex {len(vert)}")
-    lines += [f"property {'uchar' if dt == 'u1' else 'float'} {name}" for name, dt in fields]
+    lines += [f"property {ply_type[dt]} {name}" for name, dt in fields]
     lines += [f"element face {len(face)}", "property list uchar int vertex_indices", "end_header"]
     header = ("\n".join(lines) + "\n").encode("ascii")
-    atomic_write_bytes(path, [header, vert.tobytes(), face.tobytes()])
+    return [header, vert.tobytes(), face.tobytes()]
 
 
 def read_ply(path: str | Path) -> Mesh:

@@ -15,9 +15,9 @@ from scipy import ndimage
 
 from . import _vtk
 from .errors import SurfaceError
-from .io import Progress
 from .mesh import Mesh
 from .model import Volume
+from .progress import Progress
 
 #: Bone level as a fraction of the soft-tissue/air gap above the soft-tissue mode. On a calibrated scanner the
 #: gap is ~1000 HU and this gives ~+400 HU, the usual level for skulls that keeps thin orbital and nasal bone
@@ -93,7 +93,7 @@ def histogram_modes(volume: Volume, *, max_samples: int = 4_000_000) -> tuple[fl
             sample, split = rest, rest_split
     below, above = sample[sample < split], sample[sample >= split]
     if below.size == 0 or above.size == 0:
-        raise SurfaceError("the histogram has no air/tissue split; set --skin-hu and --bone-hu")
+        raise SurfaceError("the histogram has no air/tissue split; set `skin_hu` and `bone_hu`")
     air = float(np.median(below))
     hi = float(np.percentile(above, 99.5))
     bins = max(64, int(min(1024, (hi - split) / max(1.0, (hi - split) / 1024))))
@@ -119,14 +119,14 @@ def choose_thresholds(volume: Volume, *, skin_hu: float | None = None, bone_hu: 
         skin = 0.5 * (air + soft)
         skin_method = f"histogram: midway between air mode {air:.0f} and soft-tissue mode {soft:.0f}"
     else:
-        skin, skin_method = float(skin_hu), "given (--skin-hu)"
+        skin, skin_method = float(skin_hu), "given (`skin_hu`)"
     if bone_hu is None:
         bone = soft + BONE_FRACTION_OF_GAP * (soft - air)
         bone_method = (
             f"histogram: soft-tissue mode {soft:.0f} + {BONE_FRACTION_OF_GAP} x (soft - air gap {soft - air:.0f})"
         )
     else:
-        bone, bone_method = float(bone_hu), "given (--bone-hu)"
+        bone, bone_method = float(bone_hu), "given (`bone_hu`)"
     if bone <= skin:
         raise SurfaceError(f"bone level {bone:.0f} must lie above skin level {skin:.0f}")
     return Thresholds(skin, bone, air, soft, skin_method, bone_method)

@@ -336,7 +336,7 @@ def test_tied_series_pick_the_first_and_warn(tmp_path: Path) -> None:
 
 def test_only_mr_is_refused(tmp_path: Path) -> None:
     write_dicom_series(ramp_volume(), tmp_path, modality="MR")
-    with pytest.raises(VolumeError, match=r"modality MR, not CT.*--series cannot override"):
+    with pytest.raises(VolumeError, match=r"modality MR, not CT.*`series_uid` cannot override"):
         read_dicom_series(tmp_path)
 
 

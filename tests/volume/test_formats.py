@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from facerecon.volume import Volume, VolumeError, formats
+from facerecon.volume.errors import OutputError
 from facerecon.volume.io import load_volume
 from tests.phantoms import head_phantom, rotation
 
@@ -612,7 +613,7 @@ def test_writer_arguments_are_checked(phantom: Volume, tmp_path: Path) -> None:
         formats.write_nrrd(phantom, tmp_path / "x.nrrd", encoding="bzip2")
     with pytest.raises(TypeError, match="`volume` must be a Volume"):
         formats.write_nifti(phantom.hu, tmp_path / "x.nii")  # type: ignore[arg-type]
-    with pytest.raises(VolumeError, match="cannot write"):
+    with pytest.raises(OutputError, match="folder.nrrd: cannot write: No such file or directory"):
         formats.write_nrrd(phantom, tmp_path / "no" / "such" / "folder.nrrd")
     assert list(tmp_path.iterdir()) == []
 
@@ -650,7 +651,7 @@ def test_failed_nifti_write_leaves_no_file(
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(nib, "save", full_disk)
-    with pytest.raises(VolumeError, match="cannot write: No space left on device"):
+    with pytest.raises(OutputError, match="h.nii.gz: cannot write: No space left on device"):
         formats.write_nifti(phantom, tmp_path / "h.nii.gz")
     assert list(tmp_path.iterdir()) == []
 

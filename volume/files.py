@@ -1,0 +1,60 @@
+"""The one atomic writer: every file facerecon writes goes through a temporary file in the same folder and a
+rename, so a reader (or a crash) never sees half a file and a failed write leaves the earlier file intact.
+
+The temporary file is created with mode 0666 and the kernel applies the process umask itself, so the result has
+the permissions a plainly created file would get, without reading or changing the umask (which is process-wide
+and would race with other threads).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from .errors import OutputError
+
+
+def _temporary(path: Path, suffix: str) -> tuple[int, Path]:
+    for _ in range(100):
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}{suffix}")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{path}: no free temporary name")  # pragma: no cover - 100 random collisions
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, suffix: str = ".part") -> Iterator[Path]:
+    """Yield a temporary path next to `path`, renamed onto `path` when the block ends without an exception and
+    deleted otherwise. The block writes the temporary file by name.
+
+    Raises
+    ------
+    OutputError
+        The folder is not writable, the disk is full, ... (one line naming `path`).
+    """
+    path = Path(path)
+    try:
+        fd, tmp = _temporary(path, suffix)
+        os.close(fd)
+    except OSError as exc:
+        raise OutputError(path, exc.strerror or str(exc)) from None
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and not isinstance(exc, OutputError):
+            raise OutputError(path, exc.strerror or str(exc)) from None
+        raise
+
+
+def atomic_write_bytes(path: str | Path, chunks: Iterable[bytes]) -> None:
+    """Write `chunks` to `path` atomically (see :func:`atomic_path`)."""
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:
+        for chunk in chunks:
+            fh.write(chunk)
