@@ -1,6 +1,8 @@
 # facerecon: the two Quick-start commands are `make demo` and `make test` (see README.md).
 # Both set everything up first: the Debian packages for headless rendering (installed when run as root,
-# otherwise named), then a virtual environment in .venv with facerecon installed (non-editable).
+# otherwise named), then a virtual environment in .venv with facerecon installed editable (the tests run against
+# the source tree being edited), and the package as users get it (non-editable) in build/installed: import-linter
+# reads the layers from it, and `make test` runs the installed-package tests against it too.
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -10,7 +12,9 @@ APT_PACKAGES := python3-venv libglib2.0-0 libegl1 libgl1 libx11-6 libdbus-1-3 li
   fonts-dejavu-core libxkbcommon0 xvfb xauth libxcb-cursor0 libxcb-icccm4 libxcb-image0 libxcb-keysyms1 \
   libxcb-render-util0 libxcb-render0 libxcb-shape0 libxcb-util1 libxcb-xkb1 libxkbcommon-x11-0
 
-.PHONY: setup system-packages venv demo test lint bench clean
+INSTALLED := build/installed
+
+.PHONY: setup system-packages venv installed demo test lint bench clean
 
 setup: system-packages venv
 
@@ -28,19 +32,25 @@ $(BIN)/python:
 	$(BIN)/python -m pip install -q --upgrade pip
 
 venv: $(BIN)/python
-	$(BIN)/python -m pip install -q ".[test,compressed]"
-	$(BIN)/python -m pip install -q --no-deps --force-reinstall .
+	rm -rf $(VENV)/lib/python3*/site-packages/facerecon  # a non-editable copy from an older checkout
+	$(BIN)/python -m pip install -q -e ".[test,compressed]"
 	$(BIN)/python -m facerecon.fitting._bvh
+
+installed: venv
+	rm -rf $(INSTALLED)
+	$(BIN)/python -m pip install -q --no-deps --target $(INSTALLED) .
+	PYTHONPATH=$(INSTALLED) $(BIN)/python -m facerecon.fitting._bvh
 
 demo: setup
 	$(BIN)/facerecon demo --out $(OUT)
 
-lint: setup
+lint: setup installed
 	$(BIN)/ruff check app volume fitting tests
-	$(BIN)/lint-imports
+	PYTHONPATH=$(INSTALLED) $(BIN)/lint-imports
 
 test: setup lint
 	QT_API=pyqt6 $(BIN)/python -m pytest
+	QT_API=pyqt6 PYTHONPATH=$(INSTALLED) $(BIN)/python -m pytest -p no:cacheprovider -m installed
 
 bench: setup
 	$(BIN)/facerecon bench --json out/bench.json

@@ -11,8 +11,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from facerecon.cli import DEMO_EXCLUDE, CliError
-from facerecon.provenance import environment, write_json
+from facerecon.session import DEMO_EXCLUDE, FaceReconError
+from facerecon.session.provenance import environment, write_json
+
+
+class BenchError(FaceReconError):
+    """The benchmark cannot run (its data is missing)."""
 
 TARGETS = {
     "pipeline_total_s_max": 8.0,
@@ -29,6 +33,7 @@ TARGETS = {
     "landmarks_after_extract_s_max": 5.0,
     "landmarks_mean_error_mm_max": 3.0,
     "landmarks_max_error_mm_max": 8.0,
+    "case_to_report_s_max": 15.0,
 }
 
 
@@ -49,34 +54,32 @@ def _vtk_implicit_distance(mesh, points):
 
 
 def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float], dict]:
-    """Fit timings on the bundled sample with its reference landmarks, ray casting against brute force, and the
-    reconstruction's distance to the true skin of the same CT."""
+    """Fit timings on the bundled sample with its reference landmarks (one session case), the live refit after one
+    landmark moves, ray casting against brute force, and the reconstruction's distance to the true skin of the
+    same CT."""
     import numpy as np
 
     from facerecon.fitting.extra import skin_partners
     from facerecon.fitting.geometry import ClosestPoint, RayCaster, brute_force_first_hit
     from facerecon.fitting.hints import load_guides
     from facerecon.fitting.landmarks import read_markups
-    from facerecon.fitting.reconstruct import ReconstructOptions, SkullContext, reconstruct, rewarp
-    from facerecon.fitting.tables import load_table
-    from facerecon.fitting.template import load_template
-    from facerecon.reconstruct import versus_true_skin
+    from facerecon.fitting.reconstruct import SkullContext, reconstruct
     from facerecon.resources import resource_path
-    from facerecon.volume.io import load_volume
-    from facerecon.volume.surfaces import extract_surfaces
+    from facerecon.session import Case, TableChoice, steps
 
     seconds: dict[str, float] = {}
     ratios: dict[str, float] = {}
     sample = resource_path("samples", "vhf")
-    volume = load_volume(sample / "vhf_head_1mm.mha")
-    surfaces = extract_surfaces(volume)
-    landmarks = read_markups(sample / "skull_landmarks.mrk.json")
-    guides = load_guides(sample / "guides.json")
-    template, table = load_template(), load_table("rhine1984")
+    case = Case.open(sample / "vhf_head_1mm.mha")
+    steps.extract(case)
+    surfaces, volume = case.surfaces, case.volume
+    case.set_landmark_set(read_markups(sample / "skull_landmarks.mrk.json"), {"kind": "file"})
+    case.set_guides(load_guides(sample / "guides.json"), {"kind": "file", "path": "", "sha256": ""})
+    landmarks, guides, template, table = case.landmark_set(), case.guides, case.template, case.table
     seconds["skull_context_build"], ctx = _median_time(
         lambda: SkullContext(surfaces.skull, volume=volume, bone_level=surfaces.thresholds.bone), 1
     )
-    options = ReconstructOptions(sex="F", build="normal")
+    options = case.reconstruct_options()
     fits = []
 
     def fit():
@@ -84,12 +87,17 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
         return fits[-1]
 
     seconds["reconstruct_fit"], result = _median_time(fit, max(3, repeat))
-    slender = ReconstructOptions(sex="F", build="slender")
-    seconds["refit_build"], _ = _median_time(lambda: reconstruct(ctx, landmarks, template, table, slender, guides),
-                                             repeat)  # fmt: skip
+    case.set_table_choice(TableChoice(build="slender"))
+    seconds["refit_build"], _ = _median_time(lambda: steps.fit(case), repeat)
+    case.set_table_choice(TableChoice())
+    steps.fit(case)
+    # The workstation's live path: one skull landmark dragged 2 mm, its target, the hints and the last warp redone
+    # (steps.refit, the case updated).
     name = "pog"
-    moved = result.pairs_target[result.pair_names.index(name)] + np.array([0.0, -2.0, 0.0])
-    seconds["refit_one_landmark"], _ = _median_time(lambda: rewarp(result, name, moved), max(5, repeat))
+    start = case.landmarks[name].point_lps.copy()
+    moves = iter(range(1_000_000))
+    seconds["refit_one_landmark"], _ = _median_time(
+        lambda: steps.refit(case, name, start + np.array([0.0, -2.0 * (1 + next(moves) % 2), 0.0])), max(7, repeat))
 
     # Ray casting of the extra-landmark step: Embree against every-ray-every-triangle on the same meshes and rays.
     skull_o, skull_d = result.rays["skull"]
@@ -126,11 +134,10 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     seconds["skin_partner_rays"], _ = _median_time(
         lambda: skin_partners(warped, result.aligned_template, pts, n_e, pts), max(5, repeat)
     )
-    truth_cp = ClosestPoint(surfaces.skin)
-    truth = versus_true_skin(result.mesh, template.region, template.region_names, truth_cp)
-    demo_opts = ReconstructOptions(sex="F", build="normal", exclude=tuple(DEMO_EXCLUDE.split(",")))
-    demo_fit = reconstruct(ctx, landmarks, template, table, demo_opts, guides)
-    truth_demo = versus_true_skin(demo_fit.mesh, template.region, template.region_names, truth_cp)
+    case.place_landmark(name, start)
+    truth = steps.versus_true_skin(case, result)
+    case.set_table_choice(TableChoice(exclude=DEMO_EXCLUDE))
+    truth_demo = steps.versus_true_skin(case, steps.fit(case))
 
     # The evaluation's distance work, both directions (reconstruction -> true skin, true skin -> reconstruction):
     # exact distances (our float64 bounding-volume hierarchies, builds included) against VTK's implicit distance on the
@@ -150,7 +157,7 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     points = np.vstack([recon.vertices, skin.vertices])
     info = {"rays": {"skull": int(len(skull_o)), "skin": int(len(skin_o)),
                      "skull_triangles": surfaces.skull.n_triangles, "skin_triangles": warped.n_triangles},
-            "versus_true_skin": truth, "versus_true_skin_demo": {**truth_demo, "exclude": DEMO_EXCLUDE},
+            "versus_true_skin": truth, "versus_true_skin_demo": {**truth_demo, "exclude": ",".join(DEMO_EXCLUDE)},
             "extra_landmarks": result.extra["count"],
             "distance_points": int(len(points)), "distance_abs_agreement_p99_mm": round(agreement, 4),
             "skin_skull": [{k: st[k] for k in ("stage", "area_inside_bone_mm2", "max_depth_inside_bone_mm")}
@@ -194,12 +201,12 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
 
     import numpy as np
 
-    from facerecon.extract import run_extract
+    from facerecon import jobs
     from facerecon.fitting.autolandmarks import FieldOfView, detect_landmarks
     from facerecon.fitting.landmarks import read_markups
     from facerecon.fitting.register import rotation_about
-    from facerecon.landmarks import LandmarksJob, run_landmarks
     from facerecon.resources import resource_path
+    from facerecon.session import Case
     from facerecon.volume.io import load_volume
     from facerecon.volume.surfaces import extract_surfaces
 
@@ -208,9 +215,13 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
     seconds: dict[str, float] = {}
     info: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="facerecon-bench-lm-") as tmp:
-        run_extract(sample / "vhf_head_1mm.mha", Path(tmp) / "extract")
-        seconds["landmarks_after_extract"], record = _median_time(
-            lambda: run_landmarks(LandmarksJob(Path(tmp) / "extract", Path(tmp) / "lm")), repeat)
+        jobs.extract(Case.open(sample / "vhf_head_1mm.mha"), Path(tmp) / "extract")
+
+        def after_extract():  # what `facerecon landmarks EXTRACT_DIR` does
+            case, source, _ = jobs.open_for_landmarks(Path(tmp) / "extract")
+            return jobs.landmarks(case, Path(tmp) / "lm", source=source)
+
+        seconds["landmarks_after_extract"], record = _median_time(after_extract, repeat)
     seconds["landmarks_detect"] = record["timings_s"]["detect"]
     seconds["landmarks_write_and_render"] = record["timings_s"]["write_and_render"]
 
@@ -241,16 +252,21 @@ def bench_evaluate(repeat: int) -> tuple[dict[str, float], dict]:
     """`evaluate` on the bundled sample reconstructed with its reference landmarks and the default table
     (Rhine & Moore, F, normal): the time of the whole command (true skin from the CT, distances both ways, regions,
     landmark depths, error map, report.html and report.pdf) and the accuracy it reports."""
-    from facerecon.evaluate import run_evaluate
-    from facerecon.reconstruct import ReconstructJob, run_reconstruct
+    from facerecon import jobs
     from facerecon.resources import resource_path
+    from facerecon.session import Case
 
     sample = resource_path("samples", "vhf")
     with tempfile.TemporaryDirectory(prefix="facerecon-bench-ev-") as tmp:
         folder = Path(tmp) / "reconstruct"
-        run_reconstruct(ReconstructJob(sample / "vhf_head_1mm.mha", folder, sex="F",
-                                       landmarks=sample / "skull_landmarks.mrk.json", guides=sample / "guides.json"))
-        seconds, m = _median_time(lambda: run_evaluate(folder), repeat)
+        jobs.reconstruct(Case.open(sample / "vhf_head_1mm.mha"), folder,
+                         landmarks_file=sample / "skull_landmarks.mrk.json", guides_file=sample / "guides.json")
+
+        def evaluate_command():  # what `facerecon evaluate RECON_DIR` does: the CT read and segmented again
+            case, record = jobs.open_reconstruction(folder)
+            return jobs.evaluate(case, folder, record=record)[0]
+
+        seconds, m = _median_time(evaluate_command, repeat)
     keys = ("within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm", "hausdorff_mm")
     info = {k: m[k] for k in keys}
     info["truth_to_reconstruction"] = {k: m["truth_to_reconstruction"][k] for k in keys}
@@ -259,6 +275,38 @@ def bench_evaluate(repeat: int) -> tuple[dict[str, float], dict]:
     info["table"], info["landmarks"] = "rhine1984 F normal", "the sample's reference (skull_landmarks.mrk.json)"
     # evaluate's own timing (CT, true skin, distances, error map and table written) stops before the report.
     return {"evaluate_sample": seconds, "evaluate_before_report": m["timings_s"]["total"]}, info
+
+
+def bench_case_to_report(dicom: Path, repeat: int) -> tuple[dict[str, float], dict[str, float], dict]:
+    """The whole chain on the real DICOM series in one process (one case: CT → surfaces → automatic landmarks →
+    reconstruction → evaluation with report.html and report.pdf, the files `reconstruct` and `evaluate` write),
+    beside the same through the two commands (`reconstruct`, then `evaluate` on its folder, which reads and
+    segments the CT again); and saving and loading that case as a folder."""
+    from facerecon import jobs
+    from facerecon.session import Case, load_case, save_case
+
+    seconds: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="facerecon-bench-chain-") as tmp:
+        runs = iter(range(1000))
+        seconds["case_to_report"], (case, metrics) = _median_time(
+            lambda: jobs.case_to_report(dicom, Path(tmp) / f"chain{next(runs)}"), repeat)
+
+        def two_commands():
+            folder = Path(tmp) / f"two{next(runs)}"
+            jobs.reconstruct(Case.open(dicom), folder)
+            case2, record = jobs.open_reconstruction(folder)
+            return jobs.evaluate(case2, folder, record=record)[0]
+
+        seconds["case_to_report_two_commands"], metrics2 = _median_time(two_commands, 1)
+        seconds["case_save"], _ = _median_time(lambda: save_case(case, Path(tmp) / f"case{next(runs)}"), repeat)
+        save_case(case, Path(tmp) / "case")
+        case.place_landmark("pog", case.landmarks["pog"].point_lps + 0.5)
+        seconds["case_autosave_after_edit"], _ = _median_time(lambda: save_case(case, Path(tmp) / "case"), repeat)
+        seconds["case_load"], loaded = _median_time(lambda: load_case(Path(tmp) / "case"), repeat)
+    ratios = {"case_to_report_vs_two_commands": seconds["case_to_report_two_commands"] / seconds["case_to_report"]}
+    info = {"within_2_5mm_pct": metrics["within_2_5mm_pct"], "two_commands_within_2_5mm_pct":
+            metrics2["within_2_5mm_pct"], "stages_s": {k: v.get("total") for k, v in case.timings.items()}}  # fmt: skip
+    return seconds, ratios, info
 
 
 def find_data_dir(data_dir: str | Path | None) -> Path:
@@ -271,7 +319,7 @@ def find_data_dir(data_dir: str | Path | None) -> Path:
     for c in candidates:
         if (c / "vhf-head" / "dicom").is_dir():
             return c.resolve()
-    raise CliError(
+    raise BenchError(
         f"{candidates[0]}: the benchmark needs the shared data (vhf-head/dicom); pass --data DIR or set FACERECON_DATA"
     )
 
@@ -289,7 +337,8 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     """Run every benchmark, print a table and optionally write ``{"seconds", "ratios", "memory_mb", ...}``."""
     from skimage import measure
 
-    from facerecon.extract import run_extract
+    from facerecon import jobs
+    from facerecon.session import Case
     from facerecon.volume import _vtk
     from facerecon.volume.io import load_volume
     from facerecon.volume.surfaces import choose_thresholds
@@ -323,7 +372,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     records = []
     with tempfile.TemporaryDirectory(prefix="facerecon-bench-") as tmp:
         def pipeline() -> dict:
-            record = run_extract(dicom, Path(tmp) / "out")
+            record = jobs.extract(Case.open(dicom), Path(tmp) / "out")
             records.append(record)
             return record
 
@@ -345,6 +394,10 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     print("evaluate on the bundled sample ...")
     ev_seconds, ev_info = bench_evaluate(repeat)
     seconds.update(ev_seconds)
+    print("the whole chain on the DICOM series, one case ...")
+    ch_seconds, ch_ratios, ch_info = bench_case_to_report(dicom, repeat)
+    seconds.update(ch_seconds)
+    ratios.update(ch_ratios)
     result = {
         "seconds": {k: round(v, 4) for k, v in seconds.items()},
         "ratios": {k: round(v, 2) for k, v in ratios.items()},
@@ -353,6 +406,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         "reconstruction": rec_info,
         "landmarks": lm_info,
         "accuracy": ev_info,
+        "case_to_report": ch_info,
         "targets": TARGETS,
         "input": str(dicom),
         "shape_kji": list(volume.hu.shape),
@@ -384,6 +438,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
          and lm_info["sample"]["mean_mm"] <= TARGETS["landmarks_mean_error_mm_max"]
          and lm_info["sample"]["max_mm"] <= TARGETS["landmarks_max_error_mm_max"]),
         ("evaluate_sample <= 10 s", seconds["evaluate_sample"] <= TARGETS["evaluate_sample_s_max"]),
+        ("case_to_report <= 15 s", seconds["case_to_report"] <= TARGETS["case_to_report_s_max"]),
     ]  # fmt: skip
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
     goal = (ev_info["within_2_5mm_pct"] >= TARGETS["accuracy_within_2_5mm_pct_goal"]
@@ -396,7 +451,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     print(f"sample reconstruction vs its true skin (the template's face regions): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm")  # fmt: skip
     v = rec_info["versus_true_skin_demo"]
-    print(f"  as in the demo (without {DEMO_EXCLUDE}): mean |d| {v['mean_abs_mm']} mm, "
+    print(f"  as in the demo (without {','.join(DEMO_EXCLUDE)}): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm")  # fmt: skip
     for label, e in lm_info.items():
         if isinstance(e, dict):

@@ -51,8 +51,9 @@ from facerecon.fitting.frame import head_frame
 from facerecon.fitting.geometry import ClosestPoint
 from facerecon.fitting.landmarks import LandmarkSet, read_markups, skull_landmark_ids, write_markups
 from facerecon.fitting.skull_atlas import CRANIUM, MANDIBLE, SkullAtlas
+from facerecon.volume.files import atomic_write_bytes
 from facerecon.volume.io import load_volume
-from facerecon.volume.mesh import Mesh, atomic_write_bytes
+from facerecon.volume.mesh import Mesh
 from facerecon.volume.surfaces import decimate, extract_surfaces
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -37,7 +37,8 @@ from scipy.spatial import Delaunay, cKDTree
 
 from facerecon.fitting.geometry import ClosestPoint, ray_triangles
 from facerecon.fitting.landmarks import LandmarkSet, load_catalogue, write_markups
-from facerecon.volume.mesh import Mesh, atomic_write_bytes
+from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.mesh import Mesh
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SOURCE = REPO / ".." / "shared" / "data" / "template-ict-head"
@@ -811,7 +812,7 @@ def render_docs(built: Built, docs: Path) -> list[Path]:
     """Render the landmark and region pictures of `built` into `docs` (PNG) and return their paths."""
     import pyvista as pv
 
-    from facerecon.render import _plotter, _write_png, to_pyvista
+    from facerecon.render import offscreen_plotter, to_pyvista, write_png
 
     docs.mkdir(parents=True, exist_ok=True)
     head, lms = built.head, built.landmarks
@@ -877,7 +878,7 @@ def render_docs(built: Built, docs: Path) -> list[Path]:
 
     for pic, panels in PICTURES.items():
         size = (900 * len(panels), 900)
-        plotter = _plotter((1, len(panels)), size)
+        plotter = offscreen_plotter((1, len(panels)), size)
         try:
             for col, (title, direction, focus, half) in enumerate(panels):
                 plotter.subplot(0, col)
@@ -894,7 +895,7 @@ def render_docs(built: Built, docs: Path) -> list[Path]:
         finally:
             plotter.close()
         path = docs / f"{pic}.png"
-        _write_png(image, path)
+        write_png(image, path)
         out.append(path)
 
     # regions
@@ -903,7 +904,7 @@ def render_docs(built: Built, docs: Path) -> list[Path]:
     poly_r.point_data["rgb"] = (rgb * 255).astype(np.uint8)
     views = [("front", (0, -1, 0), (0, -60, 0), 130), ("left", (1, 0, 0), (0, -20, -10), 135),
              ("back, from the right", (-0.6, 0.8, 0.1), (0, 0, 0), 135)]  # fmt: skip
-    plotter = _plotter((1, 3), (2400, 900))
+    plotter = offscreen_plotter((1, 3), (2400, 900))
     try:
         for col, (title, direction, focus, half) in enumerate(views):
             plotter.subplot(0, col)
@@ -923,7 +924,7 @@ def render_docs(built: Built, docs: Path) -> list[Path]:
     height = image.shape[0]
     for y, _, name in rows:
         image[height - y - 22 : height - y - 2, 20:44, :3] = (np.array(REGION_RGB[name]) * 255).astype(np.uint8)
-    _write_png(image, docs / "regions.png")
+    write_png(image, docs / "regions.png")
     out.append(docs / "regions.png")
     atomic_write_bytes(docs / "README.md", [docs_readme(built).encode("utf-8")])
     out.append(docs / "README.md")

@@ -46,8 +46,9 @@ from scipy.spatial import cKDTree
 
 from facerecon.fitting.landmarks import LandmarkSet, skull_landmark_ids, write_markups
 from facerecon.fitting.register import symmetry_plane
+from facerecon.volume.files import atomic_write_bytes
 from facerecon.volume.io import load_volume
-from facerecon.volume.mesh import Mesh, atomic_write_bytes
+from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 from facerecon.volume.surfaces import DEFAULT_MIN_PIECE_FRACTION, extract_surfaces
 
@@ -1064,14 +1065,14 @@ def render_view(skull: Mesh, frame: Frame, path: Path, *, title: str, direction,
     """One labelled close-up (parallel projection) of the skull with landmark spheres, written as PNG."""
     import pyvista as pv
 
-    from facerecon.render import _plotter, _write_png, to_pyvista
+    from facerecon.render import offscreen_plotter, to_pyvista, write_png
 
     poly = to_pyvista(skull, normals=False)
     if clip_local is not None:
         lo, hi = np.asarray(clip_local[0], float), np.asarray(clip_local[1], float)
         keep = np.all((frame.local(skull.vertices) >= lo) & (frame.local(skull.vertices) <= hi), axis=1)
         poly = poly.extract_points(keep, adjacent_cells=False).extract_surface(algorithm="dataset_surface")
-    plotter = _plotter((1, 1), size)
+    plotter = offscreen_plotter((1, 1), size)
     try:
         plotter.set_background("#1d232b")
         plotter.add_mesh(poly, color=(0.95, 0.92, 0.82), smooth_shading=True, specular=0.2)
@@ -1104,7 +1105,7 @@ def render_view(skull: Mesh, frame: Frame, path: Path, *, title: str, direction,
         image = plotter.screenshot(return_img=True)
     finally:
         plotter.close()
-    _write_png(image, Path(path))
+    write_png(image, Path(path))
     return Path(path)
 
 

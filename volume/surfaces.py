@@ -109,12 +109,18 @@ def choose_thresholds(volume: Volume, *, skin_hu: float | None = None, bone_hu: 
 
     skin = midway between the air and soft-tissue modes; bone = soft + 0.36 × (soft − air), about +400 HU on a
     calibrated scanner. Both follow the scanner's own scale, so a series whose air reads −500 still works.
+    The modes are found even when both levels are given: the extraction's wire-and-pin erasing needs the
+    soft-tissue mode (without it, given levels silently switched that step off).
     """
-    air = soft = None
-    if skin_hu is None or bone_hu is None:
+    both_given = skin_hu is not None and bone_hu is not None
+    try:
         air, soft = histogram_modes(volume)
         if soft - air <= 0:
             raise SurfaceError(f"histogram modes air {air:.0f} and soft tissue {soft:.0f} are not ordered")
+    except SurfaceError:
+        if not both_given:
+            raise
+        air = soft = None
     if skin_hu is None:
         skin = 0.5 * (air + soft)
         skin_method = f"histogram: midway between air mode {air:.0f} and soft-tissue mode {soft:.0f}"

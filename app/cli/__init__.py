@@ -1,4 +1,6 @@
-"""The `facerecon` command line. Every sub-command calls the same core code as the workstation."""
+"""The `facerecon` command line: arguments in, a job (:mod:`facerecon.jobs`: session steps and the records they
+write) run, its figures printed. Errors print as one line ``facerecon: error: ...`` with exit status 2; the
+core's parameter names in messages are shown as the flags that set them."""
 
 from __future__ import annotations
 
@@ -8,13 +10,22 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from facerecon import __version__
+from facerecon.session import DEMO_EXCLUDE, FaceReconError
 
-#: Landmarks the demo leaves out on the bundled sample (tooth-borne, and its jaws are edentulous; see docs/samples).
-DEMO_EXCLUDE = "spm2,sbm2,ol"
+#: The core names parameters as the Python API spells them (in backquotes); the command line shows its flags.
+FLAGS = {"`series_uid`": "--series", "`skin_hu`": "--skin-hu", "`bone_hu`": "--bone-hu", "`landmarks`": "--landmarks",
+         "`table_csv`": "--table-csv", "`exclude`": "--exclude", "`direction_overrides`": "--direction"}
 
 
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit code 2."""
+class CliError(FaceReconError):
+    """A user-facing error of the command line itself: printed as one line, exit code 2."""
+
+
+def flags(text: str) -> str:
+    """`text` with the core's parameter names replaced by this command line's flags."""
+    for name, flag in FLAGS.items():
+        text = text.replace(name, flag)
+    return text
 
 
 def _positive_int(text: str) -> int:
@@ -113,45 +124,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _cmd_extract(args: argparse.Namespace, keep: dict | None = None) -> int:
-    from facerecon.extract import ExtractOptions, run_extract
-    from facerecon.progress import TerminalProgress
 
-    options = ExtractOptions(
-        series_uid=args.series,
-        skin_hu=args.skin_hu,
-        bone_hu=args.bone_hu,
-        smooth_iterations=args.smooth,
-        preview=not args.no_preview,
-        **({"target_triangles": args.triangles} if args.triangles else {}),
-    )
-    progress = TerminalProgress("extract")
+def _progress(label: str):
+    from facerecon.cli.progress import TerminalProgress
+
+    return TerminalProgress(label)
+
+
+def _run(label: str, fn, *args, **kwargs):
+    """Run a job with a terminal progress line (drawn on a TTY only)."""
+    progress = _progress(label)
     try:
-        record = run_extract(args.input, args.out, options, progress=progress, keep=keep)
+        return fn(*args, progress=progress, **kwargs)
     finally:
         progress.done()
-    th = record["thresholds"]
-    unit = "HU" if record["volume"]["values"] == "HU" else "(scanner units)"
-    print(f"skin  {record['skin']['triangles']:>8,} triangles at {th['skin_hu']:.0f} {unit} ({th['skin_method']})")
-    print(f"skull {record['skull']['triangles']:>8,} triangles at {th['bone_hu']:.0f} {unit} ({th['bone_method']})")
-    for warning in record["volume"]["meta"].get("warnings", []):
-        print(f"warning: {warning}")
-    print(f"wrote {args.out}/skin.ply, skull.ply, extract.json" + ("" if args.no_preview else ", preview.png"))
-    print(f"total {record['timings_s']['total']:.1f} s")
+
+
+def _cmd_extract(args: argparse.Namespace) -> int:
+    from facerecon import jobs
+    from facerecon.session import Case, ExtractChoice
+
+    choice = ExtractChoice(series_uid=args.series, skin_hu=args.skin_hu, bone_hu=args.bone_hu,
+                           smooth_iterations=args.smooth,
+                           **({"target_triangles": args.triangles} if args.triangles else {}))  # fmt: skip
+    case = Case.open(args.input, extract=choice)
+    record = _run("extract", jobs.extract, case, args.out, preview=not args.no_preview)
+    print_extract(record, args.out, preview=not args.no_preview)
     return 0
 
 
-def _cmd_landmarks(args: argparse.Namespace) -> int:
-    from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
-    from facerecon.landmarks import LandmarksJob, run_landmarks
-    from facerecon.progress import TerminalProgress
+def print_extract(record: dict, out: Path, *, preview: bool) -> None:
+    th = record["thresholds"]
+    unit = "HU" if record["volume"]["values"] == "HU" else "(scanner units)"
+    print(f"skin  {record['skin']['triangles']:>8,} triangles at {th['skin_hu']:.0f} {unit} "
+          f"({flags(th['skin_method'])})")  # fmt: skip
+    print(f"skull {record['skull']['triangles']:>8,} triangles at {th['bone_hu']:.0f} {unit} "
+          f"({flags(th['bone_method'])})")  # fmt: skip
+    for warning in record["volume"]["meta"].get("warnings", []):
+        print(f"warning: {flags(warning)}")
+    print(f"wrote {out}/skin.ply, skull.ply, extract.json" + (", preview.png" if preview else ""))
+    print(f"total {record['timings_s']['total']:.1f} s")
 
-    progress = TerminalProgress("landmarks")
-    try:
-        record = run_landmarks(LandmarksJob(args.input, args.out, series_uid=args.series, render=not args.no_render),
-                               progress=progress)  # fmt: skip
-    finally:
-        progress.done()
+
+def _cmd_landmarks(args: argparse.Namespace) -> int:
+    from facerecon import jobs
+    from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
+
+    case, source, t_read = jobs.open_for_landmarks(args.input, series_uid=args.series)
+    record = _run("landmarks", jobs.landmarks, case, args.out, source=source or None, render=not args.no_render)
+    if t_read:
+        record["timings_s"]["read_extract_folder"] = round(t_read, 3)
     lms = record["landmarks"]
     defined = [n for n, v in lms.items() if v["status"] == "defined"]
     o = record["orientation"]
@@ -165,59 +187,67 @@ def _cmd_landmarks(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_reconstruct(args: argparse.Namespace, prepared=None) -> int:
+def _reconstruct_case(args: argparse.Namespace):
     from facerecon.fitting.hints import HintOptions
-    from facerecon.progress import TerminalProgress
-    from facerecon.reconstruct import ReconstructJob, run_reconstruct
+    from facerecon.session import Case, ExtractChoice, FitChoice, TableChoice
 
-    job = ReconstructJob(
-        input=args.input, out=args.out, landmarks=args.landmarks, guides=args.guides, table=args.table,
-        table_csv=args.table_csv, sex=args.sex, build=args.build,
-        exclude=tuple(e.strip() for e in args.exclude.split(",") if e.strip()), allow_fallback=not args.no_fallback,
-        hints=None if args.no_hints else HintOptions(nose_tip=args.nose_tip, mouth=args.mouth),
-        extra_landmarks=not args.no_extra, normal_radius_mm=args.normal_radius, series_uid=args.series,
-        direction_overrides=dict(args.direction),
-        preview=not args.no_preview,
-    )  # fmt: skip
-    progress = TerminalProgress("reconstruct")
-    try:
-        record = run_reconstruct(job, progress=progress, prepared=prepared)
-    finally:
-        progress.done()
-    stages = record["skin_skull"]
+    table = TableChoice(table=args.table, sex=args.sex, build=args.build, csv=args.table_csv,
+                        exclude=tuple(e.strip() for e in args.exclude.split(",") if e.strip()),
+                        allow_fallback=not args.no_fallback)  # fmt: skip
+    fit = FitChoice(hints=None if args.no_hints else HintOptions(nose_tip=args.nose_tip, mouth=args.mouth),
+                    extra_landmarks=not args.no_extra, normal_radius_mm=args.normal_radius,
+                    direction_overrides=tuple(args.direction))  # fmt: skip
+    return Case.open(args.input, extract=ExtractChoice(series_uid=args.series), table=table, fit=fit)
+
+
+def _cmd_reconstruct(args: argparse.Namespace, case=None) -> int:
+    from facerecon import jobs
+
+    case = case or _reconstruct_case(args)
+    record = _run("reconstruct", jobs.reconstruct, case, args.out, landmarks_file=args.landmarks,
+                  guides_file=args.guides, preview=not args.no_preview)  # fmt: skip
+    print_reconstruction(record, args.out, preview=not args.no_preview)
+    return 0
+
+
+def print_reconstruction(record: dict, out: Path, *, preview: bool) -> None:
+    from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
+
     auto = record["landmarks_file"]
+    p = record["parameters"]
     if auto.get("automatic"):
-        from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
-
         print(f"automatic landmarks: {len(auto['undefined'])} undefined ({', '.join(auto['undefined']) or 'none'}), "
               f"{len(auto['low_confidence'])} below confidence {LOW_CONFIDENCE:g} "
               f"({', '.join(auto['low_confidence']) or 'none'})")
     print(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
-          f"table {record['table']['name']} {args.sex} {args.build}")  # fmt: skip
-    for st in stages:
+          f"table {record['table']['name']} {p['sex']} {p['build']}")  # fmt: skip
+    for st in record["skin_skull"]:
         print(f"  after {st['stage']:<16} skin inside bone {st['area_inside_bone_mm2']:>8.0f} mm2, "
               f"max depth {st['max_depth_inside_bone_mm']:.1f} mm")  # fmt: skip
     for note in record["notes"]:
-        print(f"note: {note}")
+        print(f"note: {flags(note)}")
     v = record["versus_true_skin"]
     print(f"versus the true skin of this CT (face, {v['vertices']} vertices): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm "
           f"(one-directional, vertex-weighted; see reconstruction.json)")  # fmt: skip
-    print(f"wrote {args.out}/reconstruction.ply, .obj, skull_landmarks.mrk.json, skin_targets.mrk.json, "
-          f"reconstruction.json" + ("" if args.no_preview else ", preview.png"))  # fmt: skip
+    print(f"wrote {out}/reconstruction.ply, .obj, skull_landmarks.mrk.json, skin_targets.mrk.json, "
+          f"reconstruction.json" + (", preview.png" if preview else ""))  # fmt: skip
     print(f"total {record['timings_s']['total']:.1f} s")
+
+
+def _cmd_evaluate(args: argparse.Namespace, case=None, record=None) -> int:
+    from facerecon import jobs
+
+    if case is None:
+        case, record = jobs.open_reconstruction(args.folder, truth=args.truth)
+    metrics, report = _run("evaluate", jobs.evaluate, case, args.folder, record=record)
+    print_evaluation(metrics, report, args.folder)
     return 0
 
 
-def _cmd_evaluate(args: argparse.Namespace, prepared=None) -> int:
-    from facerecon.evaluate import run_evaluate
-    from facerecon.progress import TerminalProgress
-
-    progress = TerminalProgress("evaluate")
-    try:
-        m = run_evaluate(args.folder, truth=args.truth, progress=progress, prepared=prepared)
-    finally:
-        progress.done()
+def print_evaluation(m: dict, report, folder: Path) -> None:
+    if report.pdf_problem:
+        print(f"facerecon: {report.pdf_problem}", file=sys.stderr)
     print(f"face, reconstruction -> true skin ({m['sign']}):")
     print(f"  {m['within_2_5mm_pct']:.1f} % within 2.5 mm, {m['within_5mm_pct']:.1f} % within 5 mm, "
           f"mean |d| {m['mean_abs_mm']:.2f} mm, mean signed {m['mean_signed_mm']:+.2f} mm, "
@@ -229,55 +259,50 @@ def _cmd_evaluate(args: argparse.Namespace, prepared=None) -> int:
         if r.get("n"):
             print(f"  {name:<9} {r['within_2_5mm_pct']:5.1f} % within 2.5 mm, "
                   f"mean signed {r['mean_signed_mm']:+6.2f} mm")  # fmt: skip
-    pdf = ", report.pdf" if (args.folder / "report.pdf").exists() else ""
-    print(f"wrote {args.folder}/metrics.json, error_map.ply, distances.csv, report.html{pdf}")
-    return 0
+    pdf = ", report.pdf" if report.pdf is not None else ""
+    print(f"wrote {folder}/metrics.json, error_map.ply, distances.csv, report.html{pdf}")
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from facerecon.progress import TerminalProgress
-    from facerecon.validate import run_validate
+    from facerecon.cli.validate import run_validate
 
-    progress = TerminalProgress("validate")
-    try:
-        summary = run_validate(args.inputs, args.out, landmarks_dir=args.landmarks_dir, sex=args.sex,
-                               build=args.build, workers=args.workers, scheduler=args.scheduler,
-                               progress=progress)  # fmt: skip
-    finally:
-        progress.done()
+    summary = _run("validate", run_validate, args.inputs, args.out, landmarks_dir=args.landmarks_dir, sex=args.sex,
+                   build=args.build, workers=args.workers, scheduler=args.scheduler)  # fmt: skip
     print(f"{summary['ok']} of {summary['cases']} cases ok ({summary['parallel']}, {summary['seconds']:.0f} s)")
     if "within_2_5mm_pct" in summary:
         w = summary["within_2_5mm_pct"]
         print(f"within 2.5 mm: mean {w['mean']:.1f} %, median {w['median']:.1f} % (min {w['min']:.1f}, "
               f"max {w['max']:.1f})")  # fmt: skip
     for f in summary["failed"]:
-        print(f"failed: {f['case']}: {f['error']}")
+        print(f"failed: {f['case']}: {flags(f['error'])}")
     print(f"wrote {args.out}/cases.csv, summary.json")
     return 0 if summary["ok"] else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    """The main job on the bundled sample, as one case: extract → automatic landmarks → fit → evaluate, each
+    step reusing the last; the three folders are the ones `extract`, `reconstruct` and `evaluate` write."""
+    from facerecon import jobs
     from facerecon.resources import resource_path
+    from facerecon.session import Case, TableChoice
 
     sample = resource_path("samples", "vhf", "vhf_head_1mm.mha")
     print(f"sample: {sample} (Visible Human Female head CT, public domain; see CREDIT.md beside it)")
+    case = Case.open(sample, table=TableChoice(sex="F", exclude=DEMO_EXCLUDE))
     print("step 1/3: extract skin and skull")
-    keep: dict = {}
-    rc = _cmd_extract(build_parser().parse_args(["extract", str(sample), "--out", str(args.out / "extract")]), keep)
-    if rc:
-        return rc
+    record = _run("extract", jobs.extract, case, args.out / "extract")
+    print_extract(record, args.out / "extract", preview=True)
     print("step 2/3: place the skull landmarks automatically and reconstruct the face, Rhine & Moore F normal")
-    print(f"  leaving out {DEMO_EXCLUDE}: this cadaver has no upper teeth and no molars, so the tissue depths at "
-          "these tooth-borne landmarks mean little here (docs/samples/README.md); the paper left out spm2 and sbm2 "
-          "too")  # fmt: skip
-    rc = _cmd_reconstruct(build_parser().parse_args([
-        "reconstruct", str(sample), "--out", str(args.out / "reconstruct"), "--sex", "F", "--exclude", DEMO_EXCLUDE,
-    ]), prepared=keep["prepared"])  # fmt: skip
-    if rc:
-        return rc
+    print(f"  leaving out {','.join(DEMO_EXCLUDE)}: this cadaver has no upper teeth and no molars, so the tissue "
+          "depths at these tooth-borne landmarks mean little here (docs/samples/README.md); the paper left out spm2 "
+          "and sbm2 too")  # fmt: skip
+    out = args.out / "reconstruct"
+    record = _run("reconstruct", jobs.reconstruct, case, out)
+    print_reconstruction(record, out, preview=True)
     print("step 3/3: compare with the true skin of the same CT")
-    return _cmd_evaluate(build_parser().parse_args(["evaluate", str(args.out / "reconstruct")]),
-                         prepared=keep["prepared"])  # fmt: skip
+    metrics, report = _run("evaluate", jobs.evaluate, case, out, record=record)
+    print_evaluation(metrics, report, out)
+    return 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -288,26 +313,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from facerecon.volume.errors import SurfaceError, VolumeError
-
     parser = build_parser()
     args = parser.parse_args(argv)
-    from facerecon.fitting.hints import GuideError
-    from facerecon.fitting.landmarks import LandmarkError
-    from facerecon.fitting.reconstruct import ReconstructionError
-    from facerecon.fitting.skull_atlas import AtlasError
-    from facerecon.fitting.tables import TableError
-    from facerecon.fitting.warp import WarpError
-
     handlers = {"extract": _cmd_extract, "landmarks": _cmd_landmarks, "reconstruct": _cmd_reconstruct,
-                "evaluate": _cmd_evaluate,
-                "validate": _cmd_validate, "demo": _cmd_demo, "bench": _cmd_bench}  # fmt: skip
-    user_errors = (VolumeError, SurfaceError, CliError, LandmarkError, TableError, WarpError, ReconstructionError,
-                   GuideError, AtlasError)  # fmt: skip
+                "evaluate": _cmd_evaluate, "validate": _cmd_validate, "demo": _cmd_demo,
+                "bench": _cmd_bench}  # fmt: skip
     try:
         return handlers[args.command](args)
-    except user_errors as exc:
-        print(f"facerecon: error: {exc}", file=sys.stderr)
+    except FaceReconError as exc:
+        print(f"facerecon: error: {flags(str(exc))}", file=sys.stderr)
         return 2
     except OSError as exc:
         where = exc.filename or ""

@@ -21,14 +21,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from facerecon.cli import CliError
-from facerecon.provenance import environment, write_json
-from facerecon.volume.mesh import atomic_write_bytes
+from facerecon.session import FaceReconError
+from facerecon.session.provenance import environment, write_json
+from facerecon.volume.files import atomic_write_bytes
 
 COLUMNS = ("case", "status", "within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm",
            "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "landmarks", "undefined_landmarks",
            "low_confidence_landmarks", "seconds", "input", "error")  # fmt: skip
 SUMMARY_KEYS = ("within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm", "hausdorff_mm")
+
+
+class ValidateError(FaceReconError, ValueError):
+    """Inputs `validate` cannot run on (no input, a missing one, two with one name, no dask)."""
 
 
 @dataclass(frozen=True)
@@ -53,7 +57,7 @@ def discover_cases(inputs: list[Path], landmarks_dir: Path | None) -> list[Case]
     for path in inputs:
         name = case_name(path)
         if name in seen:
-            raise CliError(f"{path}: two inputs share the case name {name!r}; rename one")
+            raise ValidateError(f"{path}: two inputs share the case name {name!r}; rename one")
         seen.add(name)
         lm = landmarks_dir / f"{name}.mrk.json" if landmarks_dir else None
         gd = landmarks_dir / f"{name}.guides.json" if landmarks_dir else None
@@ -62,27 +66,31 @@ def discover_cases(inputs: list[Path], landmarks_dir: Path | None) -> list[Case]
 
 
 def run_case(case: Case, out_dir: str, sex: str, build: str) -> dict[str, Any]:
-    """Reconstruct and evaluate one case into ``out_dir/<case>``; a row for the table (errors included)."""
-    from facerecon.evaluate import run_evaluate
-    from facerecon.reconstruct import ReconstructJob, run_reconstruct
+    """Reconstruct and evaluate one case into ``out_dir/<case>`` (one session case: the CT is read and segmented
+    once); a row for the table (errors included)."""
+    from facerecon import jobs
+    from facerecon.session import Case as SessionCase
+    from facerecon.session import TableChoice
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"case": case.name, "input": str(case.input),
                            "landmarks": "file" if case.landmarks else "automatic"}  # fmt: skip
     folder = Path(out_dir) / case.name
     try:
-        job = ReconstructJob(input=case.input, out=folder, landmarks=case.landmarks, guides=case.guides, sex=sex,
-                             build=build, preview=False)  # fmt: skip
-        record = run_reconstruct(job)
+        session = SessionCase.open(case.input, table=TableChoice(sex=sex, build=build))
+        record = jobs.reconstruct(session, folder, landmarks_file=case.landmarks, guides_file=case.guides,
+                                  preview=False)  # fmt: skip
         source = record["landmarks_file"]
         if source.get("automatic"):
             row["undefined_landmarks"] = " ".join(source["undefined"])
             row["low_confidence_landmarks"] = " ".join(source["low_confidence"])
-        m = run_evaluate(folder)
+        m, report = jobs.evaluate(session, folder, record=record)
+        if report.pdf_problem:
+            row["error"] = report.pdf_problem
         row.update({k: m[k] for k in SUMMARY_KEYS + ("median_abs_mm", "p95_abs_mm")})
         row["truth_within_2_5mm_pct"] = m["truth_to_reconstruction"]["within_2_5mm_pct"]
         row["status"] = "ok"
-    except (ValueError, RuntimeError, OSError) as exc:  # user-facing errors: one line
+    except (FaceReconError, ValueError, RuntimeError, OSError) as exc:  # user-facing errors: one line
         row.update(status="error", error=str(exc).splitlines()[0])
     except Exception as exc:  # a bug: keep the case's traceback for the report, go on with the others
         row.update(status="error", error=f"{type(exc).__name__}: {exc} | {traceback.format_exc(limit=3)!r}")
@@ -116,10 +124,10 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
                  progress=None) -> dict[str, Any]:  # fmt: skip
     """Run every case; write ``cases.csv`` and ``summary.json`` into `out`; return the summary."""
     if not inputs:
-        raise CliError("validate needs at least one INPUT")
+        raise ValidateError("validate needs at least one INPUT")
     missing = [p for p in inputs if not p.exists()]
     if missing:
-        raise CliError(f"{missing[0]}: no such file or folder")
+        raise ValidateError(f"{missing[0]}: no such file or folder")
     cases = discover_cases(inputs, landmarks_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -135,11 +143,11 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
             from distributed import Client
             from distributed import as_completed as dask_completed
         except ImportError:
-            raise CliError("--scheduler needs dask.distributed: pip install 'facerecon[cluster]'") from None
+            raise ValidateError("--scheduler needs dask.distributed: pip install 'facerecon[cluster]'") from None
         try:
             client = Client(scheduler, timeout="10s")
         except (OSError, TimeoutError) as exc:
-            raise CliError(f"{scheduler}: cannot reach the dask scheduler ({exc})") from None
+            raise ValidateError(f"{scheduler}: cannot reach the dask scheduler ({exc})") from None
         with client:
             futures = [client.submit(run_case, c, str(out), sex, build, pure=False) for c in cases]
             for fut in dask_completed(futures):

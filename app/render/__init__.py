@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from facerecon.volume.mesh import Mesh, atomic_write_bytes
+from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.mesh import Mesh
 
 SKIN_RGB = (0.93, 0.76, 0.65)
 BONE_RGB = (0.95, 0.92, 0.82)
@@ -33,21 +34,21 @@ def to_pyvista(mesh: Mesh, *, normals: bool = True):
     return poly
 
 
-def _plotter(shape: tuple[int, int], window_size: tuple[int, int]):
-    os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
+def offscreen_plotter(shape: tuple[int, int], window_size: tuple[int, int]):
+    """A pyvista plotter rendering off-screen. Off-screen is this plotter's own argument: the module-wide
+    ``pyvista.OFF_SCREEN`` flag is left alone, as pyvistaqt's interactors in a GUI process read it."""
     if not os.environ.get("DISPLAY"):
         # No X server: go straight to EGL (Mesa's software rasteriser) instead of failing over from X with a warning.
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     import pyvista as pv
 
-    pv.OFF_SCREEN = True
     return pv.Plotter(off_screen=True, shape=shape, window_size=list(window_size), border=False)
 
 
 @contextmanager
-def _panels(shape: tuple[int, int], window_size: tuple[int, int]):
+def panels(shape: tuple[int, int], window_size: tuple[int, int]):
     """An off-screen plotter of `shape` subplots, closed however the drawing ends."""
-    plotter = _plotter(shape, window_size)
+    plotter = offscreen_plotter(shape, window_size)
     try:
         yield plotter
     finally:
@@ -60,7 +61,7 @@ def centre_radius(mesh: Mesh) -> tuple[np.ndarray, float]:
     return 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
 
 
-def _set_view(plotter, centre: np.ndarray, radius: float, view: str | tuple) -> None:
+def set_view(plotter, centre: np.ndarray, radius: float, view: str | tuple) -> None:
     """Camera on `view` (a VIEWS name, or ``(direction towards the camera, up)`` in LPS) around `centre`."""
     direction, up = VIEWS[view] if isinstance(view, str) else view
     direction = np.asarray(direction, float) / np.linalg.norm(direction)
@@ -78,7 +79,7 @@ def render_skull_in_skin(
 ) -> Path:
     """Front and left views of the skull inside a translucent skin, written atomically as PNG."""
     path = Path(path)
-    with _panels((1, 2), window_size) as plotter:
+    with panels((1, 2), window_size) as plotter:
         skin_pv, skull_pv = to_pyvista(skin, normals=False), to_pyvista(skull, normals=False)
         centre, radius = centre_radius(skin)
         for col, view in enumerate(("front", "left")):
@@ -90,9 +91,9 @@ def render_skull_in_skin(
             plotter.add_mesh(skin_pv, color=SKIN_RGB, opacity=skin_opacity, smooth_shading=True)
             label = {"front": "front (anterior)", "left": "left side"}[view]
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
-            _set_view(plotter, centre, radius, view)
+            set_view(plotter, centre, radius, view)
         image = plotter.screenshot(return_img=True)
-    _write_png(image, path, provenance)
+    write_png(image, path, provenance)
     return path
 
 
@@ -116,7 +117,7 @@ def png_bytes(image: np.ndarray, text: dict[str, str] | None = None) -> bytes:
     return numpy_support.vtk_to_numpy(writer.GetResult()).tobytes()
 
 
-def _write_png(image: np.ndarray, path: Path, text: dict[str, str] | None = None) -> None:
+def write_png(image: np.ndarray, path: Path, text: dict[str, str] | None = None) -> None:
     """PNG written atomically (temporary file, then rename)."""
     atomic_write_bytes(path, [png_bytes(image, text)])
 
@@ -127,27 +128,27 @@ def render_reconstruction(
 ) -> Path:
     """2 × 2 panel: the reconstruction front and left; over the skull (front); over the true skin (left)."""
     path = Path(path)
-    with _panels((2, 2), window_size) as plotter:
+    with panels((2, 2), window_size) as plotter:
         recon_pv, skull_pv = to_pyvista(recon, normals=False), to_pyvista(skull, normals=False)
         truth_pv = to_pyvista(true_skin, normals=False) if true_skin is not None else None
         centre, radius = centre_radius(recon)
-        panels = [
+        views = [
             ((0, 0), "front", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
             ((0, 1), "left", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
             ((1, 0), "front", "over the skull", [(skull_pv, BONE_RGB, 1.0), (recon_pv, SKIN_RGB, 0.4)]),
         ]
         if truth_pv is not None:
-            panels.append(((1, 1), "left", "over the true skin (blue)",
+            views.append(((1, 1), "left", "over the true skin (blue)",
                            [(truth_pv, (0.35, 0.55, 0.95), 1.0), (recon_pv, SKIN_RGB, 0.55)]))  # fmt: skip
-        for (r, c), view, label, meshes in panels:
+        for (r, c), view, label, meshes in views:
             plotter.subplot(r, c)
             plotter.set_background("#1d232b")
             for mesh, colour, opacity in meshes:
                 plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
-            _set_view(plotter, centre, radius * 0.8, view)
+            set_view(plotter, centre, radius * 0.8, view)
         image = plotter.screenshot(return_img=True)
-    _write_png(image, path, provenance)
+    write_png(image, path, provenance)
     return path
 
 
@@ -163,7 +164,7 @@ def render_landmarks(
     import pyvista as pv
 
     path = Path(path)
-    with _panels((1, 2), window_size) as plotter:
+    with panels((1, 2), window_size) as plotter:
         skull_pv = to_pyvista(skull, normals=False)
         if scalars is not None:
             skull_pv.point_data["part"] = scalars
@@ -205,7 +206,7 @@ def render_landmarks(
             if missing and col == 0:
                 text += "\nundefined (not in the scan): " + ", ".join(missing)
             plotter.add_text(text, font_size=10, color="white")
-            _set_view(plotter, centre, radius * 0.85, camera)
+            set_view(plotter, centre, radius * 0.85, camera)
         image = plotter.screenshot(return_img=True)
-    _write_png(image, path, provenance)
+    write_png(image, path, provenance)
     return path

@@ -7,24 +7,23 @@ from __future__ import annotations
 import base64
 import html
 import json
-import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from facerecon.evaluate import COLOUR_LIMIT_MM, error_colours
 from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
-from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, Evaluation
+from facerecon.fitting.evaluate import COLOUR_LIMIT_MM, REGIONS, SIGN_NOTE, WITHIN_MM, Evaluation, error_colours
 from facerecon.fitting.frame import HeadFrame, head_frame
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
-from facerecon.render import BONE_RGB, SKIN_RGB, _panels, _set_view, centre_radius, png_bytes, to_pyvista
-from facerecon.report_pdf import ReportContent, write_pdf
-from facerecon.volume.mesh import Mesh, atomic_write_bytes
+from facerecon.render import BONE_RGB, SKIN_RGB, centre_radius, panels, png_bytes, set_view, to_pyvista
+from facerecon.report.pdf import ReportContent, write_pdf
+from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.mesh import Mesh
 
 TRUTH_RGB = (0.35, 0.55, 0.95)
 RECON_HEX, TRUTH_HEX = "#d9822b", "#2f6fdb"
-WITHIN_MM = 2.5
 DIFF_FLAG_MM = 5.0
 
 
@@ -46,7 +45,7 @@ def _img(png: bytes, alt: str) -> str:
 def render_heat_maps(recon: Mesh, signed: np.ndarray, window_size=(960, 400)) -> bytes:
     """Front, left and oblique views of the reconstruction coloured by signed distance (grey outside the face)."""
     views = ("front", "left", "oblique")
-    with _panels((1, len(views)), window_size) as plotter:
+    with panels((1, len(views)), window_size) as plotter:
         poly = to_pyvista(recon, normals=False)
         poly.point_data["rgb"] = error_colours(signed)
         centre, radius = centre_radius(recon)
@@ -55,13 +54,13 @@ def render_heat_maps(recon: Mesh, signed: np.ndarray, window_size=(960, 400)) ->
             plotter.set_background("#1d232b")
             plotter.add_mesh(poly, scalars="rgb", rgb=True, smooth_shading=True, specular=0.1)
             plotter.add_text(view, font_size=9, color="white")
-            _set_view(plotter, centre, radius * 0.8, view)
+            set_view(plotter, centre, radius * 0.8, view)
         return png_bytes(plotter.screenshot(return_img=True))
 
 
 def render_superimposition(recon: Mesh, truth_skin: Mesh, skull: Mesh, window_size=(960, 520)) -> bytes:
     """Front and left: translucent reconstruction over the (translucent, blue) true skin with the skull inside."""
-    with _panels((1, 2), window_size) as plotter:
+    with panels((1, 2), window_size) as plotter:
         meshes = [(to_pyvista(skull, normals=False), BONE_RGB, 1.0),
                   (to_pyvista(truth_skin, normals=False), TRUTH_RGB, 0.35),
                   (to_pyvista(recon, normals=False), SKIN_RGB, 0.5)]  # fmt: skip
@@ -72,7 +71,7 @@ def render_superimposition(recon: Mesh, truth_skin: Mesh, skull: Mesh, window_si
             for mesh, colour, opacity in meshes:
                 plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
             plotter.add_text(f"{view}: reconstruction (skin) over true skin (blue), skull", font_size=8, color="white")
-            _set_view(plotter, centre, radius * 0.85, view)
+            set_view(plotter, centre, radius * 0.85, view)
         return png_bytes(plotter.screenshot(return_img=True))
 
 
@@ -338,10 +337,20 @@ def _figures(m: dict) -> str:
                                for k, key, f, u in keys) + "</table>"  # fmt: skip
 
 
+@dataclass
+class Report:
+    """What :func:`write_report` wrote: the page, and the PDF or why there is none."""
+
+    html: Path
+    pdf: Path | None
+    pdf_problem: str | None = None
+
+
 def write_report(folder: Path, *, evaluation: Evaluation, recon: Mesh, truth_skin: Mesh, skull: Mesh,
-                 metrics: dict, record: dict, landmarks: LandmarkSet | None = None) -> Path:  # fmt: skip
-    """Write ``folder/report.html`` (self-contained) and ``folder/report.pdf`` (the same content, A4) and return
-    the page's path. A PDF that cannot be made (Qt fails) is reported on stderr; the page is still written."""
+                 metrics: dict, record: dict, landmarks: LandmarkSet | None = None) -> Report:  # fmt: skip
+    """Write ``folder/report.html`` (self-contained) and ``folder/report.pdf`` (the same content, A4). A PDF that
+    cannot be made (Qt fails) is not written, and an older one is removed (it would contradict the new page);
+    the returned :class:`Report` says why, and the page is still written."""
     folder = Path(folder)
     if landmarks is None:
         landmarks = read_markups(folder / "skull_landmarks.mrk.json")
@@ -378,14 +387,12 @@ the reconstruction misses.""",
     path = folder / "report.html"
     atomic_write_bytes(path, [_page(parts).encode("utf-8")])
     try:
-        write_pdf(folder / "report.pdf", parts)
+        return Report(path, write_pdf(folder / "report.pdf", parts))
     except RuntimeError as exc:
         stale = folder / "report.pdf"
         old = stale.exists()
         stale.unlink(missing_ok=True)  # an older PDF would contradict the new page
-        print(f"facerecon: {stale} not written: {exc}" + ("; the older one was removed" if old else ""),
-              file=sys.stderr)  # fmt: skip
-    return path
+        return Report(path, None, f"{stale} not written: {exc}" + ("; the older one was removed" if old else ""))
 
 
 def _page(p: ReportContent) -> str:

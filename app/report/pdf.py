@@ -1,6 +1,6 @@
 """`report.pdf` of `facerecon evaluate`: the report's content on numbered A4 pages, laid out by Qt off-screen.
 
-The layout runs in a child process (``python -m facerecon.report_pdf``, the content pickled on its stdin). Qt must
+The layout runs in a child process (``python -m facerecon.report.pdf``, the content pickled on its stdin). Qt must
 own the main thread of the process it runs in, and it aborts the whole process when it cannot start; in a child,
 neither constrains the caller (a dask worker thread in `validate`, the test session), and a failure becomes one
 RuntimeError. This module imports no VTK, so the child starts in a fraction of a second.
@@ -15,7 +15,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from facerecon.volume.mesh import atomic_write_bytes
+from facerecon.volume.files import atomic_write_bytes
 
 # Qt's rich-text engine knows a subset of CSS (no flex, no max-width); sizes are in points, for print.
 PRINT_CSS = """
@@ -31,7 +31,7 @@ MARGIN_MM, FOOTER_MM = 15.0, 10.0
 PAGE_WIDTH_PX = round((210 - 2 * MARGIN_MM) / 25.4 * 96)
 PAGE_HEIGHT_PX = round((297 - 2 * MARGIN_MM - FOOTER_MM) / 25.4 * 96)
 # The child that lays the PDF out (replaced by a failing command in the tests).
-CHILD = (sys.executable, "-m", "facerecon.report_pdf")
+CHILD = (sys.executable, "-m", "facerecon.report.pdf")
 
 
 @dataclass

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from facerecon import __version__
-from facerecon.volume.mesh import atomic_write_bytes
+from facerecon.volume.files import atomic_write_bytes
 
 _PACKAGES = ("numpy", "scipy", "scikit-image", "pydicom", "vtk", "pyvista", "fast-simplification", "nibabel", "embreex",
              "numba")
@@ -62,10 +62,14 @@ def environment() -> dict[str, Any]:
     }
 
 
+def json_bytes(record: Any, *, indent: int = 2) -> bytes:
+    """A JSON record as UTF-8 (numpy values and paths as plain JSON; floats to their last digit)."""
+    return (json.dumps(record, indent=indent, sort_keys=False, default=_jsonable) + "\n").encode("utf-8")
+
+
 def write_json(path: str | Path, record: dict[str, Any]) -> None:
     """Write a JSON record atomically (temporary file, then rename)."""
-    text = json.dumps(record, indent=2, sort_keys=False, default=_jsonable) + "\n"
-    atomic_write_bytes(path, [text.encode("utf-8")])
+    atomic_write_bytes(path, [json_bytes(record)])
 
 
 def _jsonable(obj: Any) -> Any:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from facerecon.cli import main
-from facerecon.progress import TerminalProgress
+from facerecon.cli.progress import TerminalProgress
 from facerecon.volume.formats import write_metaimage
 from facerecon.volume.mesh import read_ply
 
@@ -175,6 +175,7 @@ def test_progress_draws_only_on_a_terminal():
 
 
 @pytest.mark.slow
+@pytest.mark.installed
 def test_demo_runs_from_the_installed_package(tmp_path):
     """The README's main job: the console script finds the bundled sample through the package."""
     exe = Path(sys.executable).with_name("facerecon")
@@ -193,6 +194,16 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     assert "automatic landmarks" in proc.stdout
     for name in ("report.html", "landmarks.png", "guides.json", "skull_landmarks.mrk.json"):
         assert (tmp_path / "demo" / "reconstruct" / name).is_file(), name
+    # The demo's figures, pinned to the values recorded for this sample (README; commit 90c0b22 and after). The
+    # chain is deterministic on a machine; across CPUs and BLAS builds float rounding moves the decimated meshes'
+    # distances by far less than 1e-3 mm, and rounding the landmarks to 1e-5 mm moved the headline by 0.02 point.
+    # A regression of one point fails.
+    m = json.loads((tmp_path / "demo" / "reconstruct" / "metrics.json").read_text())
+    assert m["within_2_5mm_pct"] == pytest.approx(25.57, abs=0.3)
+    assert m["within_5mm_pct"] == pytest.approx(47.64, abs=0.3)
+    assert m["mean_abs_mm"] == pytest.approx(7.196, abs=0.05)
+    assert m["truth_to_reconstruction"]["within_2_5mm_pct"] == pytest.approx(22.87, abs=0.3)
+    assert recon["versus_true_skin"]["within_2_5mm_pct"] == pytest.approx(22.1, abs=0.3)
 
 
 def test_preview_records_its_provenance(tmp_path, phantom_mha):

@@ -203,3 +203,25 @@ def test_evaluate_writes_metrics_map_and_csv(cli_run, capsys):
 
 def test_evaluate_bad_folder(tmp_path, capsys):
     assert "not a reconstruction folder" in _bad(["evaluate", str(tmp_path)], capsys)
+
+
+def test_evaluate_without_a_mandible_is_one_line(tmp_path, capsys):
+    """A skull whose landmarks leave the mandible out (no menton) cannot bound the face: evaluate says so in one
+    line (it was a ValueError traceback) and writes none of its files."""
+    import json as json_
+
+    doc = json_.loads((SAMPLE / "skull_landmarks.mrk.json").read_text())
+    mandible = {"me", "pog", "b", "id", "go", "ol", "sbm2"}  # the catalogue's landmarks on the mandible
+    for cp in doc["markups"][0]["controlPoints"]:
+        if cp["label"].split("_")[0] in mandible:
+            cp["positionStatus"], cp["position"] = "undefined", [0.0, 0.0, 0.0]
+    lm = tmp_path / "no_mandible.mrk.json"
+    lm.write_text(json_.dumps(doc))
+    out = tmp_path / "recon"
+    assert main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--landmarks", str(lm),
+                 "--no-preview"]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["evaluate", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("facerecon: error: the face region needs menton (me)"), err
+    assert not (out / "metrics.json").exists() and not (out / "report.html").exists()

@@ -82,7 +82,7 @@ def test_without_a_pdf_the_page_is_still_written(evaluated, monkeypatch, capsys)
     line and removes the older PDF (it would contradict the new page); nothing half-written is left."""
     import sys
 
-    from facerecon import report_pdf
+    from facerecon.report import pdf as report_pdf
 
     assert (evaluated / "report.pdf").exists()
     before = (evaluated / "report.html").stat().st_mtime_ns
@@ -100,7 +100,7 @@ def test_without_a_pdf_the_page_is_still_written(evaluated, monkeypatch, capsys)
 
 def test_pdf_without_fonts_is_refused(tmp_path, monkeypatch):
     """Qt without any font would write pages without text: that is an error, not a PDF."""
-    from facerecon.report_pdf import ReportContent, write_pdf
+    from facerecon.report.pdf import ReportContent, write_pdf
 
     conf = tmp_path / "fonts.conf"
     conf.write_text(f'<?xml version="1.0"?><fontconfig><dir>{tmp_path / "none"}</dir>'

@@ -9,8 +9,8 @@ import shutil
 import pytest
 
 from facerecon.cli import main
+from facerecon.cli.validate import run_validate
 from facerecon.resources import resource_path
-from facerecon.validate import run_validate
 
 SAMPLE = resource_path("samples", "vhf")
 
@@ -38,11 +38,18 @@ def test_processes_one_row_per_case_and_failures_kept(cases, tmp_path, capsys):
     with (out / "cases.csv").open() as fh:
         rows = {r["case"]: r for r in csv.DictReader(fh)}
     assert set(rows) == {"caseA", "caseB", "caseC"}
-    assert rows["caseA"]["status"] == "ok" and 0 < float(rows["caseA"]["within_2_5mm_pct"]) < 100
-    assert rows["caseA"]["landmarks"] == "file"
+    # Each case's figures pinned to the values recorded for the sample (reference landmarks: 23.01 % of the face
+    # within 2.5 mm, mean |d| 8.561 mm; automatic landmarks: 24.07 %, 8.702 mm; Rhine & Moore F normal). Float
+    # rounding across CPUs and BLAS builds moves them by hundredths (rounding the landmarks to 1e-5 mm moved the
+    # headline by 0.02 point); a regression of one point fails.
+    assert rows["caseA"]["status"] == "ok" and rows["caseA"]["landmarks"] == "file"
+    assert float(rows["caseA"]["within_2_5mm_pct"]) == pytest.approx(23.01, abs=0.3)
+    assert float(rows["caseA"]["mean_abs_mm"]) == pytest.approx(8.561, abs=0.05)
     # The same CT without a landmark file: the full automatic pipeline, its landmark caveats in the row.
     assert rows["caseB"]["status"] == "ok" and rows["caseB"]["landmarks"] == "automatic"
-    assert 0 < float(rows["caseB"]["within_2_5mm_pct"]) < 100 and rows["caseB"]["undefined_landmarks"] == ""
+    assert float(rows["caseB"]["within_2_5mm_pct"]) == pytest.approx(24.07, abs=0.3)
+    assert float(rows["caseB"]["mean_abs_mm"]) == pytest.approx(8.702, abs=0.05)
+    assert rows["caseB"]["undefined_landmarks"] == ""
     assert rows["caseC"]["status"] == "error" and "caseC.mha" in rows["caseC"]["error"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cases"] == 3 and summary["ok"] == 2 and "2 worker" in summary["parallel"]

@@ -1,0 +1,210 @@
+"""What each command does, as functions: session steps, then the records and pictures they write.
+
+A job takes a case (or what opens one), runs the steps it needs, and writes its folder; it prints nothing and
+returns the record it wrote. The command line (:mod:`facerecon.cli`) parses arguments into a job and prints its
+record; ``validate``, ``demo``, ``bench`` and the workstation's Write-report button run the same jobs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from facerecon.fitting.hints import load_guides
+from facerecon.fitting.landmarks import read_markups
+from facerecon.report.html import Report, write_report
+from facerecon.session import records, steps
+from facerecon.session.case import Case
+from facerecon.session.folder import case_from_extract_folder, case_from_reconstruction_folder
+from facerecon.session.provenance import sha256_file
+from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
+
+PREVIEW = {"preview.png": "front and left renders: skull inside translucent skin"}
+LANDMARKS_PICTURE = {"landmarks.png": "labelled front and side views of the skull in the head's own frame, "
+                                      "coloured by confidence"}  # fmt: skip
+RECON_PREVIEW = {"preview.png": "front and left: reconstruction over the skull, and over the true skin"}
+
+
+def extract(case: Case, out: Path, *, preview: bool = True, progress: Progress | None = None,
+            cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
+    """`facerecon extract`: the surfaces, ``preview.png`` and ``extract.json``."""
+    mon = monitor(progress, cancel)
+    t0 = time.perf_counter()
+    steps.extract(case, progress=scaled(mon, 0.0, 0.85))
+    t = time.perf_counter()
+    case.input_hash()
+    timings = {"hash": time.perf_counter() - t}
+    out.mkdir(parents=True, exist_ok=True)
+    mon(0.87, "writing surfaces")
+    t = time.perf_counter()
+    records.write_surfaces(case, out)
+    timings["write_meshes"] = time.perf_counter() - t
+    pictures = {}
+    if preview:
+        mon(0.92, "rendering preview")
+        t = time.perf_counter()
+        from facerecon.render import render_skull_in_skin
+
+        s = case.surfaces
+        comment = records.mesh_comments(case, "extract")
+        render_skull_in_skin(s.skin, s.skull, out / "preview.png", title=case.title,
+                             provenance={"Software": "facerecon extract", "Source": " ".join(comment),
+                                         "Comment": f"skin {s.thresholds.skin:.1f} HU, "
+                                                    f"bone {s.thresholds.bone:.1f} HU; frame LPS"})  # fmt: skip
+        timings["preview"] = time.perf_counter() - t
+        pictures = PREVIEW
+    step = case.timings.get("extract", {})
+    timings = {"load": step.get("load", 0.0), "surfaces": step.get("surfaces", 0.0), **timings,
+               "total": time.perf_counter() - t0}  # fmt: skip
+    record = records.extract_record(case, {**records.EXTRACT_OUTPUTS, **pictures})
+    record["timings_s"] = {**records._rounded(timings), **case.surfaces.info["timings_s"]}
+    records.write_json(out / "extract.json", record)
+    return record
+
+
+def open_for_landmarks(input_path: Path, *, series_uid: str | None = None) -> tuple[Case, dict[str, Any], float]:
+    """A case for the `landmarks` command: from an extract folder (its surfaces read, the CT not), or a CT.
+    Returns the case, the record's input entry and the time spent reading."""
+    t0 = time.perf_counter()
+    if input_path.is_dir() and (input_path / "extract.json").is_file():
+        case, record = case_from_extract_folder(input_path)
+        source = {**record["input"], "extract_folder": str(input_path.resolve()),
+                  "skull.ply_sha256": sha256_file(input_path / "skull.ply")}  # fmt: skip
+        return case, source, time.perf_counter() - t0
+    from facerecon.session.case import ExtractChoice
+
+    return Case.open(input_path, extract=ExtractChoice(series_uid=series_uid)), {}, 0.0
+
+
+def landmarks(case: Case, out: Path, *, source: dict[str, Any] | None = None, render: bool = True,
+              progress: Progress | None = None, cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
+    """`facerecon landmarks`: automatic skull landmarks, their markups, guides, picture and ``landmarks.json``."""
+    mon = monitor(progress, cancel)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    extracted = not case.is_current("surfaces")
+    steps.detect(case, progress=scaled(mon, 0.0, 0.85))
+    if extracted:  # from the CT (not an extract folder): the record says what was read and at which level
+        step = case.timings.get("extract", {})
+        timings.update(load=step.get("load", 0.0), extract=step.get("surfaces", 0.0))
+        source = {**records.input_record(case), "bone_hu": case.surfaces.thresholds.bone}
+    timings["detect"] = case.timings["detect"]["detect"]
+    prov = {"tool": "facerecon landmarks", "input_sha256": (source or {}).get("sha256"),
+            "atlas": records.atlas_provenance()}  # fmt: skip
+    mon(0.85, "writing")
+    t = time.perf_counter()
+    files = records.write_landmark_files(case, out, prov)
+    if render:
+        render_landmark_picture(case, out / "landmarks.png", "facerecon landmarks", prov)
+        files.update(LANDMARKS_PICTURE)
+    timings["write_and_render"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    record = records.landmarks_record(case, source or {}, files, timings)
+    records.write_json(out / "landmarks.json", record)
+    return record
+
+
+def render_landmark_picture(case: Case, path: Path, software: str, provenance: dict[str, Any]) -> None:
+    from facerecon.render import render_landmarks
+
+    confidence = {n: lm.confidence for n, lm in case.landmarks.items() if lm.confidence is not None}
+    render_landmarks(case.surfaces.skull, case.landmark_set(), path, title=case.title, confidence=confidence,
+                     frame=case.detection.frame if case.detection is not None else None,
+                     provenance={"Software": software, "Source": json.dumps(provenance)[:2000]})  # fmt: skip
+
+
+def reconstruct(case: Case, out: Path, *, landmarks_file: Path | None = None, guides_file: Path | None = None,
+                preview: bool = True, progress: Progress | None = None,
+                cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
+    """`facerecon reconstruct`: the case's landmarks from `landmarks_file` or placed automatically, the guides
+    from `guides_file` or measured with them; the fit; its files, pictures and ``reconstruction.json``."""
+    mon = monitor(progress, cancel)
+    t0 = time.perf_counter()
+    if landmarks_file is not None:
+        lm = read_markups(landmarks_file)
+        case.set_landmark_set(lm, {"kind": "file", "path": str(landmarks_file.resolve()),
+                                   "sha256": sha256_file(landmarks_file)})  # fmt: skip
+    if guides_file is not None:
+        case.set_guides(load_guides(guides_file), {"kind": "file", "path": str(guides_file.resolve()),
+                                                   "sha256": sha256_file(guides_file)})  # fmt: skip
+    case.table  # noqa: B018 - a bad table or CSV fails before the CT is read
+    steps.extract(case, progress=scaled(mon, 0.0, 0.7))
+    timings = {"load": case.timings.get("extract", {}).get("load", 0.0),
+               "extract": case.timings.get("extract", {}).get("surfaces", 0.0)}  # fmt: skip
+    if landmarks_file is None:
+        mon(0.7, "placing the skull landmarks automatically")
+        steps.detect(case, progress=scaled(mon, 0.7, 0.72))
+        timings["landmarks"] = case.timings["detect"]["total"]
+    steps.fit(case, progress=scaled(mon, 0.72, 0.9))
+    fit_t = case.timings["fit"]
+    timings.update(skull_context=fit_t["skull_context"], reconstruct=fit_t["reconstruct"],
+                   versus_true_skin=fit_t["versus_true_skin"])
+    mon(0.9, "writing")
+    out.mkdir(parents=True, exist_ok=True)
+    pictures: dict[str, str] = {}
+    if preview:
+        t = time.perf_counter()
+        if landmarks_file is None:
+            prov = {**records.reconstruction_provenance(case), "atlas": records.atlas_provenance()}
+            render_landmark_picture(case, out / "landmarks.png", "facerecon landmarks", prov)
+            pictures.update(LANDMARKS_PICTURE)
+        from facerecon.render import render_reconstruction
+
+        s, t_ = case.surfaces, case.table_choice
+        render_reconstruction(case.reconstruction.mesh, s.skull, s.skin, out / "preview.png",
+                              title=f"{case.title} {t_.sex} {t_.build}",
+                              provenance={"Software": "facerecon reconstruct",
+                                          "Source": "; ".join(records.mesh_comments(case, "reconstruct"))})  # fmt: skip
+        pictures.update(RECON_PREVIEW)
+        timings["preview"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    return records.write_reconstruction(case, out, pictures=pictures, timings=timings)
+
+
+def open_reconstruction(folder: Path, *, truth: Path | None = None) -> tuple[Case, dict[str, Any]]:
+    """The case a `reconstruct` folder holds, ready for :func:`evaluate` (with another CT as truth if given)."""
+    case, record = case_from_reconstruction_folder(folder)
+    if truth is not None:
+        case.set_truth(truth)
+    return case, record
+
+
+def evaluate(case: Case, folder: Path, *, record: dict[str, Any] | None = None, progress: Progress | None = None,
+             cancel: CancelToken | None = None) -> tuple[dict[str, Any], Report]:  # fmt: skip
+    """`facerecon evaluate`: compare with the true skin, write ``metrics.json``, ``error_map.ply``,
+    ``distances.csv``, ``report.html`` and ``report.pdf`` into the reconstruction `folder`."""
+    mon = monitor(progress, cancel)
+    steps.evaluate(case, progress=scaled(mon, 0.0, 0.85))
+    mon(0.85, "writing")
+    metrics = records.write_evaluation(case, folder)
+    return metrics, write_evaluation_report(case, folder, metrics, record=record, progress=scaled(mon, 0.9, 1.0))
+
+
+def write_evaluation_report(case: Case, folder: Path, metrics: dict[str, Any], *, record: dict[str, Any] | None = None,
+                            progress: Progress | None = None) -> Report:  # fmt: skip
+    """``report.html`` and ``report.pdf`` of the case's evaluation (what the workstation's Write report does)."""
+    if progress:
+        progress(0.0, "report")
+    if record is None:
+        record = json.loads((folder / "reconstruction.json").read_text(encoding="utf-8"))
+    cmp_ = case.comparison
+    skull = case.surfaces.skull if case.surfaces is not None else None
+    return write_report(folder, evaluation=cmp_.evaluation, recon=case.reconstruction.mesh, truth_skin=cmp_.truth_skin,
+                        skull=skull, metrics=metrics, record=record, landmarks=case.landmark_set())
+
+
+def case_to_report(input_path: Path, out: Path, *, exclude: tuple[str, ...] = (), sex: str = "F",
+                   build: str = "normal", preview: bool = True, progress: Progress | None = None,
+                   cancel: CancelToken | None = None) -> tuple[Case, dict[str, Any]]:  # fmt: skip
+    """The whole chain on one case in one process — CT → surfaces → automatic landmarks → reconstruction →
+    evaluation with report — into `out` (the files `reconstruct` and `evaluate` write), each step reusing the last
+    (the CT is read and segmented once). Returns the case and the metrics."""
+    from facerecon.session.case import TableChoice
+
+    mon = monitor(progress, cancel)
+    case = Case.open(input_path, table=TableChoice(sex=sex, build=build, exclude=exclude))
+    record = reconstruct(case, out, preview=preview, progress=scaled(mon, 0.0, 0.7))
+    metrics, _ = evaluate(case, out, record=record, progress=scaled(mon, 0.7, 1.0))
+    return case, metrics

@@ -1,0 +1,339 @@
+"""The files a case's steps are recorded in: the JSON records (from the case's objects) and the meshes, markups
+and tables written beside them. The commands write these; a case folder holds the same files.
+
+Every writer computes everything before its first file, writes each file atomically, and its JSON record last
+(which lists the other files), so a failed run leaves an earlier result whole.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from facerecon.fitting.autolandmarks import Detection
+from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
+from facerecon.fitting.landmarks import LandmarkSet, write_markups
+from facerecon.resources import resource_path
+from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.mesh import Mesh, write_ply
+
+from .case import Case
+from .provenance import environment, hash_input, sha256_file, write_json
+
+EXTRACT_OUTPUTS = {
+    "skin.ply": "outer skin, binary PLY, vertices in the CT's LPS mm, outward normals",
+    "skull.ply": "cranium and mandible, binary PLY, LPS mm, outward normals",
+}
+LANDMARK_OUTPUTS = {
+    "skull_landmarks.mrk.json": "the 38 catalogue skull landmarks, 3D Slicer markups, LPS mm; undefined where the "
+                                "anatomy is not in the scan; description = reason and confidence",
+    "guides.json": "hint guides for the reconstruction (LPS mm), with how each was obtained",
+    "landmarks.json": "confidences, reasons, orientation (midsagittal plane, Frankfort horizontal, rotation from the "
+                      "scanner axes), registration figures, timings and provenance",
+}  # fmt: skip
+def _rounded(timings: dict[str, float]) -> dict[str, float]:
+    return {k: round(v, 3) for k, v in timings.items()}
+
+
+def meta_for_record(meta: dict[str, Any]) -> dict[str, Any]:
+    """Volume metadata fit for JSON (long per-file lists shortened)."""
+    out = {}
+    for key, value in meta.items():
+        if isinstance(value, (list, tuple)) and len(value) > 50:
+            value = list(value[:50]) + [f"... {len(value) - 50} more"]
+        out[key] = value
+    return out
+
+
+def input_record(case: Case) -> dict[str, Any]:
+    return {**case.input_hash(), "format": case.volume.meta.get("format") if case.volume is not None else None}
+
+
+# --- extract ---------------------------------------------------------------------------------------------------
+def extract_record(case: Case, outputs: dict[str, str]) -> dict[str, Any]:
+    surfaces, volume = case.surfaces, case.volume
+    c = case.extract_choice
+    return {
+        "tool": "facerecon extract",
+        "input": input_record(case),
+        "volume": {**volume.describe(), "meta": meta_for_record(volume.meta)},
+        "thresholds": surfaces.thresholds.as_dict(),
+        "parameters": {"series_uid": c.series_uid, "skin_hu_given": c.skin_hu, "bone_hu_given": c.bone_hu,
+                       **surfaces.info["parameters"]},  # fmt: skip
+        "skin": surfaces.info["skin"],
+        "skull": surfaces.info["skull"],
+        "foreign_objects": surfaces.info.get("foreign_objects"),
+        "outputs": outputs,
+        "timings_s": {**_rounded(case.timings.get("extract", {})), **surfaces.info["timings_s"]},
+        "environment": environment(),
+    }
+
+
+def mesh_comments(case: Case, tool: str) -> list[str]:
+    return [f"facerecon {tool} of {case.title}", f"input sha256 {case.input_hash()['sha256']}"]
+
+
+def write_surfaces(case: Case, out: Path, *, double: bool = False) -> dict[str, str]:
+    """``skin.ply`` and ``skull.ply`` (float64 positions when `double`, as a case folder keeps them)."""
+    s = case.surfaces
+    comment = mesh_comments(case, "extract")
+    write_ply(s.skin, out / "skin.ply", comments=comment + [f"skin iso-level {s.thresholds.skin:.1f}"], double=double)
+    write_ply(s.skull, out / "skull.ply", comments=comment + [f"bone iso-level {s.thresholds.bone:.1f}"],
+              double=double)  # fmt: skip
+    return dict(EXTRACT_OUTPUTS)
+
+
+def write_extract(case: Case, out: Path, *, pictures: dict[str, str] | None = None) -> dict[str, Any]:
+    """What `facerecon extract` writes: the two surfaces and ``extract.json`` (listing `pictures` too)."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = write_surfaces(case, out)
+    record = extract_record(case, {**files, **(pictures or {})})
+    write_json(out / "extract.json", record)
+    return record
+
+
+# --- landmarks -------------------------------------------------------------------------------------------------
+def atlas_provenance() -> dict[str, Any]:
+    """Version and file hashes of the shipped reference skull."""
+    folder = resource_path("skull_atlas")
+    info = json.loads((folder / "atlas.json").read_text())
+    return {"version": info["version"], "credit": info["source"]["credit"],
+            "sha256": {f: sha256_file(folder / f) for f in ("skull_atlas.npz", "skull_landmarks.mrk.json",
+                                                             "guides.json")}}  # fmt: skip
+
+
+def described_landmarks(case: Case) -> LandmarkSet:
+    """The case's skull landmarks for a markups file: every catalogue id, each description its reason and, for
+    automatic ones, ``[confidence c]``; status defined/undefined as Slicer knows it."""
+    lm = case.landmark_set()
+    desc = []
+    for name, d in zip(lm.names, lm.descriptions, strict=True):
+        c = case.landmarks[name].confidence
+        desc.append(f"{d} [confidence {c:.2f}]" if c is not None else d)
+    return LandmarkSet(lm.names, lm.points_lps, lm.status, desc, dict(lm.info))
+
+
+def guides_document(case: Case, provenance: dict[str, Any]) -> dict[str, Any]:
+    g = case.guides
+    return {"frame": "LPS", "units": "mm", "automatic": case.guides_source.get("kind") == "automatic",
+            "points": {k: [round(float(c), 4) for c in v] for k, v in (g.points if g else {}).items()},
+            "notes": (g.info.get("notes") if g else None) or {}, "facerecon": provenance}  # fmt: skip
+
+
+def write_landmark_files(case: Case, out: Path, provenance: dict[str, Any]) -> dict[str, str]:
+    """``skull_landmarks.mrk.json`` (all 38, with reasons and confidences) and ``guides.json``."""
+    out.mkdir(parents=True, exist_ok=True)
+    automatic = case.landmarks_source.get("kind") == "automatic"
+    confidence = {n: lm.confidence for n, lm in case.landmarks.items() if lm.confidence is not None}
+    write_markups(described_landmarks(case), out / "skull_landmarks.mrk.json",
+                  name="automatic skull landmarks" if automatic else "skull landmarks",
+                  provenance={**provenance, "automatic": automatic, "confidence": confidence})  # fmt: skip
+    atomic_write_bytes(out / "guides.json", [json.dumps(guides_document(case, provenance), indent=1).encode()])
+    return {k: v for k, v in LANDMARK_OUTPUTS.items() if k != "landmarks.json"}
+
+
+def detection_summary(case: Case) -> dict[str, Any]:
+    """The detector's summary with the case's current landmark states (an examiner's edits show)."""
+    det: Detection = case.detection
+    out = det.summary()
+    out["landmarks"] = {n: {"position_lps": None if lm.point_lps is None else [round(float(c), 4)
+                                                                               for c in lm.point_lps],
+                            "confidence": lm.confidence,
+                            "status": "defined" if lm.defined else "undefined", "reason": lm.reason,
+                            "case_status": lm.status}
+                        for n, lm in case.landmarks.items()}  # fmt: skip
+    out["undefined"] = [n for n, lm in case.landmarks.items() if not lm.defined]
+    out["low_confidence"] = case.low_confidence_landmarks()
+    return out
+
+
+def landmarks_record(case: Case, source: dict[str, Any], outputs: dict[str, str],
+                     timings: dict[str, float]) -> dict[str, Any]:  # fmt: skip
+    """``landmarks.json``: `timings` are the command's own (reading, detection, writing)."""
+    det = case.detection
+    return {
+        "tool": "facerecon landmarks",
+        "input": source,
+        "atlas": atlas_provenance(),
+        "parameters": {**det.info["parameters"], "series_uid": case.extract_choice.series_uid},
+        **detection_summary(case),
+        "outputs": {**outputs, "landmarks.json": LANDMARK_OUTPUTS["landmarks.json"]},
+        "timings_s": {**_rounded(timings), **{f"detect.{k}": v for k, v in det.info["timings_s"].items()}},
+        "environment": environment(),
+    }
+
+
+# --- reconstruct -----------------------------------------------------------------------------------------------
+def write_obj(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, path: Path, comments: list[str]) -> None:
+    """Wavefront OBJ with texture coordinates (positions in LPS mm, stated in the header)."""
+    lines = ["# facerecon reconstruction, frame LPS, units mm"] + [f"# {c}" for c in comments]
+    lines += [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in mesh.vertices]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
+    f, t = mesh.faces + 1, face_uv + 1
+    lines += [f"f {a}/{d} {b}/{e} {c}/{g}" for (a, b, c), (d, e, g) in zip(f, t, strict=True)]
+    atomic_write_bytes(path, [("\n".join(lines) + "\n").encode("ascii")])
+
+
+def reconstruction_provenance(case: Case) -> dict[str, Any]:
+    return {"tool": "facerecon reconstruct", "input_sha256": case.input_hash()["sha256"],
+            "template_version": case.template.info.get("version")}  # fmt: skip
+
+
+def landmark_source(case: Case) -> dict[str, Any]:
+    """Where the skull landmarks came from: the user's file, the automatic detector (with its confidences), or
+    the examiner in the workstation."""
+    src = case.landmarks_source
+    if src.get("kind") != "automatic":
+        return {**{k: v for k, v in src.items() if k != "kind"}, "automatic": False, "kind": src.get("kind")}
+    summary = detection_summary(case)
+    det = case.detection
+    return {
+        "automatic": True,
+        "method": summary["method"],
+        "atlas": atlas_provenance(),
+        "confidence": {n: lm.confidence for n, lm in case.landmarks.items() if lm.confidence is not None},
+        "reasons": {n: lm.reason for n, lm in case.landmarks.items()},
+        "undefined": summary["undefined"],
+        "low_confidence": summary["low_confidence"],
+        "orientation": summary["orientation"],
+        "registration": summary["registration"],
+        "parameters": det.info["parameters"],
+        "edited_by_examiner": [n for n, lm in case.landmarks.items() if lm.status == "placed"],
+    }
+
+
+def guides_source(case: Case) -> dict[str, Any] | None:
+    src = case.guides_source
+    if src.get("kind") == "file":
+        return {"path": src["path"], "sha256": src["sha256"], **({"edited": True} if src.get("edited") else {})}
+    if src.get("kind") == "automatic" and case.guides is not None:
+        return {"automatic": True, "points": sorted(case.guides.points), "notes": case.guides.info.get("notes"),
+                **({"edited": True} if src.get("edited") else {})}  # fmt: skip
+    return None
+
+
+def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str, float]) -> dict[str, Any]:
+    """``reconstruction.json``: `timings` are the command's own (loading, extraction, landmarks, writing)."""
+    result, template, table = case.reconstruction, case.template, case.table
+    t, f = case.table_choice, case.fit_choice
+    return {
+        "tool": "facerecon reconstruct",
+        "input": input_record(case),
+        "landmarks_file": landmark_source(case),
+        "guides_file": guides_source(case),
+        "parameters": {
+            "table": t.table, "table_csv": None if t.csv is None else str(t.csv),
+            "sex": t.sex, "build": t.build, "exclude": list(t.exclude), "allow_fallback": t.allow_fallback,
+            "normal_radius_mm": f.normal_radius_mm, "extra_landmarks": f.extra_landmarks,
+            "direction_overrides": {k: list(v) for k, v in f.direction_overrides},
+            "hints": None if f.hints is None else f.hints.__dict__, "series_uid": case.extract_choice.series_uid,
+            "thresholds": case.surfaces.thresholds.as_dict(), "skull_triangles": case.surfaces.skull.n_triangles,
+            # Unrounded, so that `evaluate` on this folder extracts the very skin this fit saw (a level 0.005 HU
+            # off gives a differently decimated mesh, and figures a few tenths of a point apart).
+            "iso_levels_exact": {"skin": float(case.surfaces.thresholds.skin),
+                                 "bone": float(case.surfaces.thresholds.bone)},
+        },  # fmt: skip
+        "table": table.describe(),
+        "template": template.info,
+        "skull_landmarks": result.skull_landmarks.as_dict(),
+        "depths": result.depths,
+        "extra_landmarks": result.extra,
+        "hints": result.hints,
+        "skin_targets": result.skin_targets.as_dict(),
+        "skin_skull": result.stages,
+        "versus_true_skin": case.versus_true_skin,
+        "notes": result.notes,
+        "outputs": outputs,
+        "timings_s": {**_rounded(timings), **{f"fit.{k}": v for k, v in result.timings.items()}},
+        "environment": environment(),
+    }
+
+
+def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | None = None,
+                         timings: dict[str, float] | None = None, double: bool = False) -> dict[str, Any]:  # fmt: skip
+    """What `facerecon reconstruct` writes: the head as PLY and OBJ, the skull landmarks (all of them, with
+    confidences, and the guides when automatic), the skin targets, and ``reconstruction.json`` last."""
+    out.mkdir(parents=True, exist_ok=True)
+    result, template, table = case.reconstruction, case.template, case.table
+    t = case.table_choice
+    comments = mesh_comments(case, "reconstruct") + [f"template {template.info.get('version')}",
+                                                     f"table {table.name} {t.sex} {t.build}"]  # fmt: skip
+    write_ply(result.mesh, out / "reconstruction.ply", comments=comments,
+              vertex_scalars={"region": template.region.astype(np.float32)}, double=double)  # fmt: skip
+    write_obj(result.mesh, template.uv, template.face_uv, out / "reconstruction.obj", comments)
+    prov = reconstruction_provenance(case)
+    files: dict[str, str] = {
+        "reconstruction.ply": "fitted head, template vertex order, LPS mm, per-vertex region code",
+        "reconstruction.obj": "the same with the template's texture coordinates",
+        "skull_landmarks.mrk.json": "skull landmarks (3D Slicer markups, LPS)",
+    }
+    if case.landmarks_source.get("kind") == "automatic":
+        # The detector's own files: all 38 landmarks (undefined ones too) with confidences, and the guides.
+        files.update(write_landmark_files(case, out, {**prov, "atlas": atlas_provenance()}))
+    else:
+        write_markups(result.skull_landmarks, out / "skull_landmarks.mrk.json", name="skull landmarks",
+                      provenance=prov)  # fmt: skip
+    write_markups(result.skin_targets, out / "skin_targets.mrk.json", name="skin targets", provenance=prov)
+    files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
+    files.update(pictures or {})
+    record = reconstruction_record(case, files, timings or {})
+    write_json(out / "reconstruction.json", record)
+    return record
+
+
+# --- evaluate --------------------------------------------------------------------------------------------------
+DISTANCE_METHOD = ("exact point-to-triangle in float64 (bounding-volume hierarchy over every triangle); sign from "
+                   "the closest triangle's normal where the closest point is inside it, from the angle-weighted "
+                   "pseudo-normal where it is on an edge or a corner (Baerentzen & Aanaes 2005)")  # fmt: skip
+
+
+def truth_record(case: Case) -> dict[str, Any]:
+    truth = case.comparison.truth
+    return case.input_hash() if truth is None else hash_input(truth)
+
+
+def metrics_record(case: Case, *, inputs: dict[str, Any]) -> dict[str, Any]:
+    cmp_ = case.comparison
+    return {
+        **cmp_.evaluation.metrics,
+        "landmarks": cmp_.landmark_depths,
+        "units": "mm",
+        "frame": "LPS",
+        "inputs": inputs,
+        "thresholds": cmp_.thresholds,
+        "distance_method": DISTANCE_METHOD,
+        "timings_s": {"total": case.timings.get("evaluate", {}).get("total")},
+        "environment": environment(),
+    }
+
+
+def write_evaluation(case: Case, folder: Path) -> dict[str, Any]:
+    """What `facerecon evaluate` writes before its report: ``error_map.ply``, ``distances.csv`` and
+    ``metrics.json`` (the reconstruction's own files must already be in `folder`, as their hashes are recorded)."""
+    ev, recon = case.comparison.evaluation, case.reconstruction.mesh
+    region_names = np.array(["outside"] + list(REGIONS))
+    label = region_names[ev.recon_region.astype(int) + 1]
+    scalars = {"signed_mm": np.nan_to_num(ev.recon_signed, nan=0.0).astype(np.float32),
+               "in_face": (ev.recon_region >= 0).astype(np.float32),
+               "region": ev.recon_region.astype(np.float32)}  # fmt: skip
+    truth = truth_record(case)
+    comments = [f"facerecon evaluate of {folder.name}", f"truth sha256 {truth['sha256']}",
+                f"signed_mm: {SIGN_NOTE}; 0 outside the face (in_face = 0)"]  # fmt: skip
+    write_ply(recon, folder / "error_map.ply", comments=comments, vertex_scalars=scalars,
+              vertex_colors=error_colours(ev.recon_signed))  # fmt: skip
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["x", "y", "z", "signed_mm", "region"])
+    for (x, y, z), d, r in zip(recon.vertices, ev.recon_signed, label, strict=True):
+        w.writerow([f"{x:.3f}", f"{y:.3f}", f"{z:.3f}", "" if np.isnan(d) else f"{d:.3f}", r])
+    atomic_write_bytes(folder / "distances.csv", [buf.getvalue().encode("ascii")])
+    inputs = {"reconstruction": sha256_file(folder / "reconstruction.ply"), "truth": truth,
+              "reconstruction_record": sha256_file(folder / "reconstruction.json")}  # fmt: skip
+    metrics = metrics_record(case, inputs=inputs)
+    write_json(folder / "metrics.json", metrics)
+    return metrics
