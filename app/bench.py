@@ -458,6 +458,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
             print(f"automatic landmarks vs reference, {label}: mean {e['mean_mm']} mm, max {e['max_mm']} mm "
                   f"(worst {', '.join(f'{n} {v[0]} mm conf {v[1]}' for n, v in e['worst'].items())})")
     if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         write_json(json_path, result)
         print(f"wrote {json_path}")
     return result
