@@ -208,3 +208,15 @@ def case_to_report(input_path: Path, out: Path, *, exclude: tuple[str, ...] = ()
     record = reconstruct(case, out, preview=preview, progress=scaled(mon, 0.0, 0.7))
     metrics, _ = evaluate(case, out, record=record, progress=scaled(mon, 0.7, 1.0))
     return case, metrics
+
+
+def write_case_report(case: Case, folder: Path, *, progress: Progress | None = None) -> tuple[dict[str, Any], Report]:
+    """What the workstation's Write report does: the case's reconstruction files and its evaluation with the
+    report, into `folder` (the files `reconstruct` and `evaluate` write; the evaluation is run if outdated)."""
+    mon = monitor(progress, None)
+    if case.comparison is None or not case.is_current("evaluation"):
+        steps.evaluate(case, progress=scaled(mon, 0.0, 0.5))
+    folder.mkdir(parents=True, exist_ok=True)
+    record = records.write_reconstruction(case, folder, timings=case.timings.get("fit", {}))
+    metrics = records.write_evaluation(case, folder)
+    return metrics, write_evaluation_report(case, folder, metrics, record=record, progress=scaled(mon, 0.6, 1.0))

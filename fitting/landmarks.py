@@ -250,3 +250,72 @@ def read_markups(path: str | Path) -> LandmarkSet:
         return LandmarkSet(names, np.array(pts).reshape(-1, 3), status, desc, {"source": str(path)})
     except LandmarkError as exc:
         raise LandmarkError(f"{path}: {exc}") from None
+
+
+FCSV_COLUMNS = "id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID"
+
+
+def fcsv_bytes(landmarks: LandmarkSet) -> bytes:
+    """3D Slicer's older markups format (``.fcsv``, version 4.11, LPS): one row per point with a position;
+    undefined points have no row (the format has no status)."""
+    import io
+
+    buf = io.StringIO()
+    buf.write(f"# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n# columns = {FCSV_COLUMNS}\n")
+    w = csv.writer(buf, lineterminator="\n")
+    for k, (name, p, s, d) in enumerate(zip(landmarks.names, landmarks.points_lps, landmarks.status,
+                                            landmarks.descriptions, strict=True)):  # fmt: skip
+        if s != "undefined":
+            w.writerow([f"vtkMRMLMarkupsFiducialNode_{k}", *(f"{c:.5f}" for c in p), 0, 0, 0, 1, 1, 1, 0, name, d, ""])
+    return buf.getvalue().encode("utf-8")
+
+
+def write_fcsv(landmarks: LandmarkSet, path: str | Path) -> None:
+    """Write :func:`fcsv_bytes` to `path` atomically."""
+    atomic_write_bytes(path, [fcsv_bytes(landmarks)])
+
+
+def read_fcsv(path: str | Path) -> LandmarkSet:
+    """Read a 3D Slicer ``.fcsv`` markups file (LPS or RAS; returned in LPS mm).
+
+    Raises
+    ------
+    LandmarkError
+        One line naming the file and the problem.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LandmarkError(f"{path}: cannot read as a .fcsv file: {getattr(exc, 'strerror', None) or exc}") from None
+    system, columns, rows = "LPS", FCSV_COLUMNS.split(","), []
+    for line in text.splitlines():
+        if line.startswith("#"):
+            key, _, value = line[1:].partition("=")
+            key, value = key.strip().lower(), value.strip()
+            if key == "coordinatesystem":
+                system = {"0": "RAS", "1": "LPS"}.get(value, value.upper())
+            elif key == "columns":
+                columns = [c.strip() for c in value.split(",")]
+        elif line.strip():
+            rows.append(line)
+    if system not in ("LPS", "RAS"):
+        raise LandmarkError(f"{path}: CoordinateSystem {system!r} is neither LPS nor RAS")
+    if not {"x", "y", "z"} <= set(columns):
+        raise LandmarkError(f"{path}: the columns line names no x, y, z ({', '.join(columns)})")
+    names, pts, desc = [], [], []
+    for n, row in enumerate(csv.reader(rows), 1):
+        rec = dict(zip(columns, row, strict=False))
+        try:
+            p = np.array([float(rec["x"]), float(rec["y"]), float(rec["z"])])
+        except (KeyError, ValueError):
+            raise LandmarkError(f"{path}: point {n} has no valid x, y, z: {row!r}") from None
+        if system == "RAS":
+            p[:2] *= -1.0
+        names.append(rec.get("label") or f"point-{n}")
+        pts.append(p)
+        desc.append(rec.get("desc", ""))
+    try:
+        return LandmarkSet(names, np.array(pts).reshape(-1, 3), ["defined"] * len(names), desc, {"source": str(path)})
+    except LandmarkError as exc:
+        raise LandmarkError(f"{path}: {exc}") from None

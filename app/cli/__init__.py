@@ -114,6 +114,16 @@ def build_parser() -> argparse.ArgumentParser:
     va.add_argument("--workers", type=_positive_int, help="worker processes (default: one per core)")
     va.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing dask.distributed scheduler")
 
+    gu = sub.add_parser("gui", help="the workstation: linked slice and 3D views, landmarks, live fitting, comparison")
+    gu.add_argument("input", type=Path, nargs="?",
+                    help="a CT (DICOM folder or file, .mha, .nrrd, .nii) or a case folder")
+    gu.add_argument("--landmarks", type=Path, help="skull landmarks to start from (.mrk.json or .fcsv); default: "
+                    "placed automatically in the background")
+    gu.add_argument("--case", type=Path, metavar="DIR", help="keep the case in DIR: written when opened, autosaved "
+                    "after every change (reopen with facerecon gui DIR)")
+    gu.add_argument("--screenshot", type=Path, metavar="PNG", help="open, wait for the background steps, write a "
+                    "PNG of the whole window and exit")
+
     de = sub.add_parser("demo", help="the main job on the bundled sample CT (Visible Human Female head)")
     de.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
 
@@ -305,6 +315,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_gui(args: argparse.Namespace) -> int:
+    from facerecon.gui import run
+
+    if args.input is not None and not args.input.exists():
+        raise CliError(f"{args.input}: no such file or folder")
+    return run(args.input, landmarks=args.landmarks, case_dir=args.case, screenshot=args.screenshot)
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from facerecon.bench import run_bench
 
@@ -316,7 +334,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"extract": _cmd_extract, "landmarks": _cmd_landmarks, "reconstruct": _cmd_reconstruct,
-                "evaluate": _cmd_evaluate, "validate": _cmd_validate, "demo": _cmd_demo,
+                "evaluate": _cmd_evaluate, "validate": _cmd_validate, "demo": _cmd_demo, "gui": _cmd_gui,
                 "bench": _cmd_bench}  # fmt: skip
     try:
         return handlers[args.command](args)

@@ -186,6 +186,9 @@ def save_case(case: Case, folder: str | Path) -> dict[str, str]:
     files = case_files(case)  # everything computed before the first write
     hashes = {name: _sha(data) for name, data in files.items()}
     folder.mkdir(parents=True, exist_ok=True)
+    for name in [*files, "case.json"]:  # temporary files of a save that was killed mid-write
+        for stale in folder.glob(f".{name}.*.part"):
+            stale.unlink(missing_ok=True)
     previous = _previous_hashes(folder)
     for name, data in files.items():
         if previous.get(name) != hashes[name] or not (folder / name).is_file():

@@ -1,0 +1,118 @@
+"""The fitting panel: table, sex, build, a custom CSV and exclusions; the fit is redone when they change, and
+refitted live (the moved landmark's target, the hints, the last warp) whenever a landmark or guide is released."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from PyQt6.QtCore import Qt
+from PyQt6.QtWidgets import (
+    QComboBox,
+    QFileDialog,
+    QFormLayout,
+    QLabel,
+    QListWidget,
+    QListWidgetItem,
+    QPushButton,
+    QVBoxLayout,
+    QWidget,
+)
+
+from facerecon.fitting.landmarks import load_catalogue
+from facerecon.fitting.tables import SHIPPED
+from facerecon.session.case import TableChoice
+
+from . import Module
+
+CUSTOM = "your own CSV…"
+
+
+class FittingModule(Module):
+    name = "fitting"
+    title = "Fitting"
+    order = 20
+
+    def create(self) -> QWidget:
+        w = QWidget()
+        layout = QVBoxLayout(w)
+        form = QFormLayout()
+        self.table = QComboBox()
+        self.table.addItems([*SHIPPED, CUSTOM])
+        self.sex = QComboBox()
+        self.sex.addItems(["F", "M"])
+        self.build = QComboBox()
+        self.build.addItems(["slender", "normal", "obese"])
+        form.addRow("table", self.table)
+        form.addRow("sex", self.sex)
+        form.addRow("build", self.build)
+        layout.addLayout(form)
+        layout.addWidget(QLabel("leave out (tissue depths that mean little here):"))
+        self.exclude = QListWidget()
+        bases = sorted({e.base for e in load_catalogue().values() if e.kind == "skull_skin"})
+        for b in bases:
+            item = QListWidgetItem(b)
+            item.setFlags(item.flags() | Qt.ItemFlag.ItemIsUserCheckable)
+            item.setCheckState(Qt.CheckState.Unchecked)
+            self.exclude.addItem(item)
+        layout.addWidget(self.exclude, 1)
+        fit = QPushButton("Fit again")
+        fit.clicked.connect(self.ctl.fit)
+        layout.addWidget(fit)
+        self.info = QLabel()
+        self.info.setWordWrap(True)
+        layout.addWidget(self.info)
+        self._csv: Path | None = None
+        self._loading = False
+        self.show_choice()
+        for combo in (self.table, self.sex, self.build):
+            combo.currentTextChanged.connect(self.apply)
+        self.exclude.itemChanged.connect(self.apply)
+        self.ctl.caseOpened.connect(self.show_choice)
+        self.ctl.reconstructionChanged.connect(self.show_fit)
+        return w
+
+    def show_choice(self) -> None:
+        self._loading = True
+        t = self.ctl.case.table_choice
+        self.table.setCurrentText(CUSTOM if t.csv is not None else t.table)
+        self.sex.setCurrentText(t.sex)
+        self.build.setCurrentText(t.build)
+        self._csv = t.csv
+        for i in range(self.exclude.count()):
+            item = self.exclude.item(i)
+            item.setCheckState(Qt.CheckState.Checked if item.text() in t.exclude else Qt.CheckState.Unchecked)
+        self._loading = False
+        self.show_fit()
+
+    def choice(self) -> TableChoice:
+        excluded = tuple(self.exclude.item(i).text() for i in range(self.exclude.count())
+                         if self.exclude.item(i).checkState() == Qt.CheckState.Checked)  # fmt: skip
+        table = self.table.currentText()
+        return TableChoice(table="rhine1984" if table == CUSTOM else table, sex=self.sex.currentText(),
+                           build=self.build.currentText(), csv=self._csv if table == CUSTOM else None,
+                           exclude=excluded)  # fmt: skip
+
+    def apply(self, *_) -> None:
+        if self._loading:
+            return
+        if self.table.currentText() == CUSTOM and self._csv is None:
+            path, _ = QFileDialog.getOpenFileName(self.window, "Tissue-depth table", "", "CSV (*.csv)")
+            if not path:
+                self.show_choice()
+                return
+            self._csv = Path(path)
+        self.window.guarded(self.ctl.set_table, self.choice())
+
+    def show_fit(self) -> None:
+        case = self.ctl.case
+        r, v = case.reconstruction, case.versus_true_skin
+        if r is None:
+            self.info.setText("no reconstruction yet: place the landmarks (or press Automatic)")
+            return
+        refit = self.ctl.last_step_s.get("refit")
+        self.info.setText(
+            f"{len(r.skull_landmarks)} landmarks + {r.extra.get('count', 0)} extra; "
+            + (f"versus the true skin: {v['within_2_5mm_pct']} % of the face within 2.5 mm, mean |d| "
+               f"{v['mean_abs_mm']} mm" if v else "")
+            + (f"<br>last refit {1000 * refit:.0f} ms" if refit else "")
+            + ("<br><i>the fit predates the last edit</i>" if not case.is_current("reconstruction") else ""))

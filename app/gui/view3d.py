@@ -1,0 +1,198 @@
+"""The 3D view (pyvistaqt): the skull, the translucent true skin and the reconstruction (plain or coloured by
+its signed error), landmarks coloured by status and confidence, their depth needles, the crosshair point; a
+click on the skull places the active landmark while placing is on. Rendered on demand only (no timer), and off
+the slice views' path: a slice drag never waits for this view."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyvista as pv
+from PyQt6.QtCore import pyqtSignal
+from PyQt6.QtWidgets import QVBoxLayout, QWidget
+from pyvistaqt import QtInteractor
+
+from facerecon.fitting.evaluate import COLOUR_LIMIT_MM, error_colours
+from facerecon.render import BONE_RGB, SKIN_RGB, VIEWS, centre_radius, set_view, to_pyvista
+
+from .controller import CaseController
+from .slice_view import confidence_colour
+from .state import ViewerState
+
+TRUTH_RGB = (0.35, 0.55, 0.95)
+
+
+def plain(n: int) -> np.ndarray:
+    """(n, 3) uint8 skin colour: the reconstruction without its heat map."""
+    return np.tile(np.array([int(255 * c) for c in SKIN_RGB], np.uint8), (n, 1))
+
+
+class View3D(QWidget):
+    maximizeRequested = pyqtSignal()
+
+    def __init__(self, state: ViewerState, controller: CaseController, parent=None) -> None:
+        super().__init__(parent)
+        self.state, self.ctl = state, controller
+        layout = QVBoxLayout(self)
+        layout.setContentsMargins(0, 0, 0, 0)
+        self.plotter = QtInteractor(self, auto_update=False, multi_samples=0)
+        self.plotter.set_background("#1d232b")
+        layout.addWidget(self.plotter.interactor)
+        self.actors: dict[str, object] = {}
+        self.meshes: dict[str, pv.PolyData] = {}
+        self.render_s: list[float] = []
+        controller.surfacesChanged.connect(self.rebuild)
+        controller.caseOpened.connect(self.rebuild)
+        controller.reconstructionChanged.connect(self.update_reconstruction)
+        controller.comparisonChanged.connect(self.update_reconstruction)
+        controller.landmarksChanged.connect(self.update_landmarks)
+        state.layersChanged.connect(self.update_layers)
+        state.activeLandmarkChanged.connect(self.update_landmarks)
+        state.cursorChanged.connect(self.update_cursor)
+        # Beside the camera's own handling (a click without a drag leaves the camera where it is).
+        self.plotter.iren.add_observer("LeftButtonPressEvent", self._on_press)
+
+    # --- scene ----------------------------------------------------------------------------------------------
+    def rebuild(self) -> None:
+        self.plotter.clear_actors()
+        self.actors, self.meshes = {}, {}
+        s = self.ctl.case.surfaces
+        if s is not None:
+            for name, mesh, colour in (("skull", s.skull, BONE_RGB), ("skin", s.skin, TRUTH_RGB)):
+                if not len(mesh.faces):
+                    continue
+                poly = to_pyvista(mesh)
+                self.meshes[name] = poly
+                self.actors[name] = self.plotter.add_mesh(poly, color=colour, smooth_shading=True, specular=0.15,
+                                                          opacity=self.state.layers[name][1], name=name,
+                                                          pickable=name == "skull", render=False)  # fmt: skip
+            centre, radius = centre_radius(s.skin if len(s.skin.faces) else s.skull)
+            set_view(self.plotter, centre, radius * 0.9, "front")
+        self.update_reconstruction(render=False)
+        self.update_landmarks(render=False)
+        self.update_cursor(render=False)
+        self.update_layers()
+
+    def update_reconstruction(self, render: bool = True) -> None:
+        r = self.ctl.case.reconstruction
+        if r is None:
+            if "reconstruction" in self.actors:
+                self.plotter.remove_actor(self.actors.pop("reconstruction"), render=False)
+                self.meshes.pop("reconstruction", None)
+        else:
+            poly = self.meshes.get("reconstruction")
+            if poly is None or poly.n_points != len(r.mesh.vertices):
+                poly = to_pyvista(r.mesh)
+                self.meshes["reconstruction"] = poly
+                poly.point_data["rgb"] = plain(poly.n_points)
+                self.actors["reconstruction"] = self.plotter.add_mesh(
+                    poly, scalars="rgb", rgb=True, smooth_shading=True, specular=0.15, name="reconstruction",
+                    pickable=False, render=False)
+            else:
+                poly.points = r.mesh.vertices
+                poly.point_data["Normals"] = r.mesh.vertex_normals()
+            self._colour_reconstruction()
+        self.update_needles(render=False)
+        self.update_layers(render=render)
+
+    def _colour_reconstruction(self) -> None:
+        poly = self.meshes.get("reconstruction")
+        if poly is None:
+            return
+        cmp_ = self.ctl.case.comparison
+        if self.state.heat_map and cmp_ is not None and len(cmp_.evaluation.recon_signed) == poly.n_points:
+            poly.point_data["rgb"] = error_colours(cmp_.evaluation.recon_signed, COLOUR_LIMIT_MM)
+        else:
+            poly.point_data["rgb"] = plain(poly.n_points)
+
+    def update_landmarks(self, render: bool = True) -> None:
+        for key in ("landmarks", "active"):
+            if key in self.actors:
+                self.plotter.remove_actor(self.actors.pop(key), render=False)
+        lms = [(n, lm) for n, lm in self.ctl.case.landmarks.items() if lm.defined]
+        if lms:
+            cloud = pv.PolyData(np.array([lm.point_lps for _, lm in lms]))
+            cloud.point_data["rgb"] = np.array([confidence_colour(lm).getRgb()[:3] for _, lm in lms], np.uint8)
+            self.actors["landmarks"] = self.plotter.add_mesh(cloud, scalars="rgb", rgb=True, point_size=10,
+                                                             render_points_as_spheres=True, pickable=False,
+                                                             name="landmarks", render=False)  # fmt: skip
+            active = self.state.active_landmark
+            lm = self.ctl.case.landmarks.get(active) if active else None
+            if lm is not None and lm.defined:
+                self.actors["active"] = self.plotter.add_mesh(pv.PolyData(lm.point_lps[None]), color="white",
+                                                              point_size=16, pickable=False, name="active",
+                                                              render_points_as_spheres=True, render=False)
+        self.update_layers(render=render)
+
+    def update_needles(self, render: bool = True) -> None:
+        if "needles" in self.actors:
+            self.plotter.remove_actor(self.actors.pop("needles"), render=False)
+        needles = list(self.ctl.needles().values())
+        if needles:
+            pts = np.array([p for ab in needles for p in ab])
+            lines = np.hstack([[2, 2 * k, 2 * k + 1] for k in range(len(needles))])
+            self.actors["needles"] = self.plotter.add_mesh(pv.PolyData(pts, lines=lines), color=(0.47, 0.78, 1.0),
+                                                           line_width=2, pickable=False, name="needles",
+                                                           render=False)  # fmt: skip
+        if render:
+            self.render()
+
+    def update_cursor(self, render: bool = True) -> None:
+        if "cursor" in self.actors:
+            self.plotter.remove_actor(self.actors.pop("cursor"), render=False)
+        if self.ctl.case.surfaces is not None:
+            self.actors["cursor"] = self.plotter.add_mesh(pv.PolyData(self.state.cursor_lps[None]), color="yellow",
+                                                          point_size=8, render_points_as_spheres=True, pickable=False,
+                                                          name="cursor", render=False)  # fmt: skip
+        if render:
+            self.render()
+
+    def update_layers(self, render: bool = True) -> None:
+        for name, actor in self.actors.items():
+            layer = {"active": "landmarks"}.get(name, name)
+            if layer in self.state.layers:
+                shown, opacity = self.state.layers[layer]
+                actor.SetVisibility(bool(shown))
+                if name in ("skull", "skin", "reconstruction"):
+                    actor.GetProperty().SetOpacity(opacity)
+        self._colour_reconstruction()
+        if render:
+            self.render()
+
+    def front(self) -> None:
+        """The camera on the head's front (the frontal view of the skull the guides are drawn on)."""
+        s = self.ctl.case.surfaces
+        det = self.ctl.case.detection
+        if s is None:
+            return
+        centre, radius = centre_radius(s.skull)
+        view = (det.frame.anterior, det.frame.superior) if det is not None else VIEWS["front"][:2]
+        set_view(self.plotter, centre, radius * 0.9, view)
+        self.render()
+
+    def render(self) -> None:
+        import time
+
+        t = time.perf_counter()
+        self.plotter.render()
+        self.render_s.append(time.perf_counter() - t)
+
+    # --- picking --------------------------------------------------------------------------------------------
+    def _on_press(self, iren, event) -> None:
+        if not (self.state.placing and self.state.active_landmark) or "skull" not in self.actors:
+            return
+        from vtkmodules.vtkRenderingCore import vtkCellPicker
+
+        x, y = iren.GetEventPosition()
+        picker = vtkCellPicker()
+        picker.SetTolerance(0.0005)
+        picker.PickFromListOn()
+        picker.AddPickList(self.actors["skull"])
+        if picker.Pick(x, y, 0, self.plotter.renderer):
+            point = np.array(picker.GetPickPosition())
+            name = self.state.active_landmark
+            self.ctl.move_landmark(name, point)
+            self.state.set_cursor(point)
+
+    def close(self) -> bool:
+        self.plotter.close()
+        return super().close()
