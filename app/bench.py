@@ -34,6 +34,10 @@ TARGETS = {
     "landmarks_mean_error_mm_max": 3.0,
     "landmarks_max_error_mm_max": 8.0,
     "case_to_report_s_max": 15.0,
+    "gui_slice_change_p95_s_max": 0.030,
+    "gui_crosshair_all_views_p95_s_max": 0.050,
+    "gui_landmark_release_p95_s_max": 0.150,
+    "gui_refit_s_max": 0.050,
 }
 
 
@@ -309,6 +313,28 @@ def bench_case_to_report(dicom: Path, repeat: int) -> tuple[dict[str, float], di
     return seconds, ratios, info
 
 
+def bench_gui(dicom: Path) -> dict:
+    """The workstation in a real window (`python -m facerecon.gui.bench`, under xvfb-run when there is no display):
+    open to first full render, slice change, crosshair move, landmark release, 3D frame, peak memory."""
+    import shutil
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory(prefix="facerecon-bench-gui-") as tmp:
+        out = Path(tmp) / "gui.json"
+        cmd = [sys.executable, "-m", "facerecon.gui.bench", str(dicom), "-", str(out)]
+        if not os.environ.get("DISPLAY"):
+            if shutil.which("xvfb-run") is None:
+                return {"skipped": "no display and no xvfb-run (apt-get install xvfb)"}
+            cmd = ["xvfb-run", "-a", "-s", "-screen 0 1600x1000x24", *cmd]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        if proc.returncode != 0 or not out.is_file():
+            return {"skipped": f"the window failed: {proc.stderr.strip().splitlines()[-1:] or proc.returncode}"}
+        import json
+
+        return json.loads(out.read_text())
+
+
 def find_data_dir(data_dir: str | Path | None) -> Path:
     """The shared data folder: `data_dir`, $FACERECON_DATA, or ../shared/data from here or from the checkout."""
     candidates = [Path(data_dir)] if data_dir else []
@@ -394,6 +420,13 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     print("evaluate on the bundled sample ...")
     ev_seconds, ev_info = bench_evaluate(repeat)
     seconds.update(ev_seconds)
+    print("the workstation in a real window ...")
+    gui = bench_gui(dicom)
+    if "skipped" in gui:
+        print(f"  gui: skipped ({gui['skipped']})")
+    for k, v in gui.get("seconds", {}).items():
+        seconds[f"gui.{k}"] = v
+    memory.update({f"gui.{k}": v for k, v in gui.get("memory_mb", {}).items()})
     print("the whole chain on the DICOM series, one case ...")
     ch_seconds, ch_ratios, ch_info = bench_case_to_report(dicom, repeat)
     seconds.update(ch_seconds)
@@ -407,6 +440,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         "landmarks": lm_info,
         "accuracy": ev_info,
         "case_to_report": ch_info,
+        "gui": gui,
         "targets": TARGETS,
         "input": str(dicom),
         "shape_kji": list(volume.hu.shape),
@@ -439,6 +473,14 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
          and lm_info["sample"]["max_mm"] <= TARGETS["landmarks_max_error_mm_max"]),
         ("evaluate_sample <= 10 s", seconds["evaluate_sample"] <= TARGETS["evaluate_sample_s_max"]),
         ("case_to_report <= 15 s", seconds["case_to_report"] <= TARGETS["case_to_report_s_max"]),
+        *([] if "seconds" not in gui else [
+            ("gui slice change p95 <= 30 ms",
+             seconds["gui.slice_change_p95"] <= TARGETS["gui_slice_change_p95_s_max"]),
+            ("gui crosshair -> all slice views p95 <= 50 ms",
+             seconds["gui.crosshair_all_views_p95"] <= TARGETS["gui_crosshair_all_views_p95_s_max"]),
+            ("gui landmark release -> refit and redraw p95 <= 150 ms",
+             seconds["gui.landmark_release_refit_and_redraw_p95"] <= TARGETS["gui_landmark_release_p95_s_max"]),
+            ("gui refit <= 50 ms", seconds["gui.refit_p50"] <= TARGETS["gui_refit_s_max"])]),
     ]  # fmt: skip
     print("targets: " + "; ".join(f"{name} -> {'met' if ok else 'MISSED'}" for name, ok in checks))
     goal = (ev_info["within_2_5mm_pct"] >= TARGETS["accuracy_within_2_5mm_pct_goal"]

@@ -153,6 +153,9 @@ class CaseController(QObject):
         return self.busy is None and not self._queue
 
     def _finished(self, name: str, result) -> None:
+        import gc
+
+        gc.freeze()  # what a step made lives long: keep it out of the collector's scans (pauses of ~0.1 s)
         self.busy = None
         self.busyChanged.emit(False)
         if name in ("extract", "load"):

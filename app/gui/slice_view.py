@@ -49,6 +49,7 @@ class SliceView(QWidget):
         self._image: tuple[tuple, QImage, Slice] | None = None
         self._contours: dict[str, tuple[tuple, list[QLineF]]] = {}
         self._drag: dict | None = None
+        self.painted = (0, 0.0, 0.0)  # paints so far, when the last one ended, how long it took (bench, tests)
         for sig in (state.cursorChanged, state.windowLevelChanged, state.activeLandmarkChanged, state.layersChanged,
                     controller.surfacesChanged, controller.landmarksChanged, controller.reconstructionChanged,
                     controller.guidesChanged):  # fmt: skip
@@ -122,6 +123,9 @@ class SliceView(QWidget):
         return cached[1]
 
     def paintEvent(self, event) -> None:  # noqa: N802 - Qt's name
+        import time
+
+        t0 = time.perf_counter()
         if self.zoom == 0.0:
             self._fit()
         p = QPainter(self)
@@ -149,6 +153,7 @@ class SliceView(QWidget):
             self._paint_landmarks(p)
         self._paint_letters(p)
         p.end()
+        self.painted = (self.painted[0] + 1, time.perf_counter(), time.perf_counter() - t0)  # count, end, seconds
 
     def _paint_crosshair(self, p: QPainter) -> None:
         x, y = self.to_screen(self.uv(self.state.cursor_lps))[0]

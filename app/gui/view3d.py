@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyvista as pv
-from PyQt6.QtCore import pyqtSignal
+from PyQt6.QtCore import QTimer, pyqtSignal
 from PyQt6.QtWidgets import QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
 
@@ -40,11 +40,19 @@ class View3D(QWidget):
         self.actors: dict[str, object] = {}
         self.meshes: dict[str, pv.PolyData] = {}
         self.render_s: list[float] = []
+        # Slice interaction stays off the 3D render path (0.1-0.2 s a frame here, Mesa on 2 cores): the 3D view is
+        # drawn when the changes pause for 150 ms (a drag's many changes in one frame, after it), as ITK-SNAP's 3D
+        # view does not follow a crosshair drag either.
+        self._pending = QTimer(self)
+        self._pending.setSingleShot(True)
+        self._pending.setInterval(150)
+        self._pending.timeout.connect(self.render)
         controller.surfacesChanged.connect(self.rebuild)
         controller.caseOpened.connect(self.rebuild)
         controller.reconstructionChanged.connect(self.update_reconstruction)
         controller.comparisonChanged.connect(self.update_reconstruction)
         controller.landmarksChanged.connect(self.update_landmarks)
+        controller.guidesChanged.connect(self.update_landmarks)
         state.layersChanged.connect(self.update_layers)
         state.activeLandmarkChanged.connect(self.update_landmarks)
         state.cursorChanged.connect(self.update_cursor)
@@ -105,9 +113,15 @@ class View3D(QWidget):
             poly.point_data["rgb"] = plain(poly.n_points)
 
     def update_landmarks(self, render: bool = True) -> None:
-        for key in ("landmarks", "active"):
+        for key in ("landmarks", "active", "guides"):
             if key in self.actors:
                 self.plotter.remove_actor(self.actors.pop(key), render=False)
+        g = self.ctl.case.guides
+        if g is not None and g.points:  # the hint guides (paper Fig. 7): nasal aperture, spine, canines
+            self.actors["guides"] = self.plotter.add_mesh(pv.PolyData(np.array(list(g.points.values()))),
+                                                          color=(0.78, 0.47, 1.0), point_size=9, pickable=False,
+                                                          render_points_as_spheres=True, name="guides",
+                                                          render=False)  # fmt: skip
         lms = [(n, lm) for n, lm in self.ctl.case.landmarks.items() if lm.defined]
         if lms:
             cloud = pv.PolyData(np.array([lm.point_lps for _, lm in lms]))
@@ -134,21 +148,29 @@ class View3D(QWidget):
                                                            line_width=2, pickable=False, name="needles",
                                                            render=False)  # fmt: skip
         if render:
-            self.render()
+            self.request_render()
 
     def update_cursor(self, render: bool = True) -> None:
-        if "cursor" in self.actors:
-            self.plotter.remove_actor(self.actors.pop("cursor"), render=False)
-        if self.ctl.case.surfaces is not None:
-            self.actors["cursor"] = self.plotter.add_mesh(pv.PolyData(self.state.cursor_lps[None]), color="yellow",
-                                                          point_size=8, render_points_as_spheres=True, pickable=False,
-                                                          name="cursor", render=False)  # fmt: skip
+        if self.ctl.case.surfaces is None:
+            return
+        point = self.meshes.get("cursor")
+        if point is None:
+            point = self.meshes["cursor"] = pv.PolyData(self.state.cursor_lps[None].copy())
+            self.actors["cursor"] = self.plotter.add_mesh(point, color="yellow", point_size=8, name="cursor",
+                                                          render_points_as_spheres=True, pickable=False,
+                                                          render=False)  # fmt: skip
+        else:
+            point.points = self.state.cursor_lps[None].copy()
         if render:
-            self.render()
+            self.request_render()
+
+    def request_render(self) -> None:
+        """Render when the changes pause (coalescing a drag's changes into one frame)."""
+        self._pending.start()
 
     def update_layers(self, render: bool = True) -> None:
         for name, actor in self.actors.items():
-            layer = {"active": "landmarks"}.get(name, name)
+            layer = {"active": "landmarks", "guides": "landmarks"}.get(name, name)
             if layer in self.state.layers:
                 shown, opacity = self.state.layers[layer]
                 actor.SetVisibility(bool(shown))
@@ -156,7 +178,7 @@ class View3D(QWidget):
                     actor.GetProperty().SetOpacity(opacity)
         self._colour_reconstruction()
         if render:
-            self.render()
+            self.request_render()
 
     def front(self) -> None:
         """The camera on the head's front (the frontal view of the skull the guides are drawn on)."""
@@ -172,6 +194,7 @@ class View3D(QWidget):
     def render(self) -> None:
         import time
 
+        self._pending.stop()
         t = time.perf_counter()
         self.plotter.render()
         self.render_s.append(time.perf_counter() - t)

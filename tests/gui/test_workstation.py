@@ -156,6 +156,19 @@ def test_the_case_folder_round_trip(window, qtbot):
         assert loaded.landmarks[name].status == lm.status
         np.testing.assert_array_equal(loaded.landmarks[name].point_lps, lm.point_lps)
     assert np.abs(loaded.reconstruction.mesh.vertices - ctl.case.reconstruction.mesh.vertices).max() <= 1e-9
+    # `facerecon gui DIR` reopens it: the same state, nothing recomputed but reading the CT for the slices.
+    from facerecon.gui.window import MainWindow
+
+    other = MainWindow()
+    try:
+        other.open(ctl.case_dir)
+        assert other.ctl.wait(60) and other.errors == []
+        assert other.ctl.last_step_s.keys() <= {"load"}
+        np.testing.assert_array_equal(other.ctl.case.landmarks["n"].point_lps, ctl.case.landmarks["n"].point_lps)
+        assert other.ctl.case.stale() == [] and other.views["axial"].current_slice() is not None
+    finally:
+        other.ctl.case_dir = None  # do not autosave over the first window's folder on close
+        other.close()
     ctl.undo.undo()
 
 
@@ -298,3 +311,21 @@ def test_screenshot_of_the_sample_case(tmp_path):
                for y in range(image.height() // 8, image.height() // 2, 7)}  # fmt: skip
     assert len(colours) > 200
     assert load_case(tmp_path / "c").reconstruction is not None
+
+
+def test_an_empty_window_offers_open_and_ctrl_q_quits(qapp, qtbot):
+    from facerecon.gui.window import MainWindow
+
+    w = MainWindow()
+    w.show()
+    qtbot.waitExposed(w)
+    assert w.windowTitle() == "facerecon"
+    file_menu = w.menuBar().actions()[0].menu()
+    labels = [a.text() for a in file_menu.actions()]
+    assert {"Open DICOM folder…", "Open volume file…", "Open case folder…", "Recent cases", "Quit"} <= set(labels)
+    for view in w.views.values():  # nothing loaded: the views paint without a volume
+        view.repaint()
+    w.activateWindow()
+    qtbot.waitUntil(w.isActiveWindow, timeout=5_000)
+    qtbot.keyClick(w, Qt.Key.Key_Q, Qt.KeyboardModifier.ControlModifier)
+    qtbot.waitUntil(lambda: not w.isVisible(), timeout=5_000)
