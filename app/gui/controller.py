@@ -14,6 +14,7 @@ import numpy as np
 from PyQt6.QtCore import QObject, QTimer, pyqtSignal
 from PyQt6.QtGui import QUndoCommand, QUndoStack
 
+from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_fcsv, read_markups, write_fcsv, write_markups
 from facerecon.session import Cancelled, CancelToken, Case, FaceReconError, load_case, save_case, steps
 from facerecon.session.case import Landmark, TableChoice
@@ -247,11 +248,13 @@ class CaseController(QObject):
         if save:
             self.schedule_save()
 
-    def move_guide(self, name: str, point_lps, *, final: bool = True) -> None:
+    def move_guide(self, name: str, point_lps, *, final: bool = True, before=None) -> None:
+        """Move hint guide `name` (paper Fig. 7); as :meth:`move_landmark`: live while dragging, one undoable
+        command on release (`before`: the point when the drag began)."""
         if not self._editable():
             return
         case = self.case
-        old = None if case.guides is None else case.guides.points.get(name)
+        old = before if before is not None else (None if case.guides is None else case.guides.points.get(name))
         if final:
             self.undo.push(_GuideEdit(self, name, old, np.asarray(point_lps, float)))
         else:
@@ -296,8 +299,22 @@ class CaseController(QObject):
         self.enqueue("evaluate", lambda c, p, t: steps.evaluate(c, progress=p, cancel=t))
 
     # --- files ----------------------------------------------------------------------------------------------
-    def import_landmarks(self, path: str | Path) -> None:
+    def import_guides(self, path: str | Path) -> None:
+        """Take the hint guides of a ``guides.json`` (as `facerecon landmarks` writes it)."""
         path = Path(path)
+        self.case.set_guides(load_guides(path), {"kind": "file", "path": str(path.resolve()),
+                                                 "sha256": sha256_file(path)})  # fmt: skip
+        self.guidesChanged.emit()
+        if self.case.reconstruction is not None:
+            self.fit()
+        self.schedule_save()
+
+    def import_landmarks(self, path: str | Path) -> None:
+        """Take the skull landmarks of a 3D Slicer file (.mrk.json or .fcsv), or the guides of a guides.json."""
+        path = Path(path)
+        if path.name.endswith("guides.json"):
+            self.import_guides(path)
+            return
         lm = read_fcsv(path) if path.suffix.lower() == ".fcsv" else read_markups(path)
         ignored = self.case.set_landmark_set(lm, {"kind": "file", "path": str(path.resolve()),
                                                   "sha256": sha256_file(path)})  # fmt: skip

@@ -54,6 +54,7 @@ class SliceView(QWidget):
                     controller.surfacesChanged, controller.landmarksChanged, controller.reconstructionChanged,
                     controller.guidesChanged):  # fmt: skip
             sig.connect(self.update)
+        state.centreRequested.connect(self.centre_cursor)
         controller.caseOpened.connect(self.reset_view)
         controller.surfacesChanged.connect(self.reset_view)
 
@@ -71,6 +72,13 @@ class SliceView(QWidget):
         p = u * self.plane.right + v * self.plane.down
         p[self.plane.axis] = self.state.cursor_lps[self.plane.axis]
         return p
+
+    def centre_cursor(self) -> None:
+        if self.zoom == 0.0:
+            self._fit()
+        self.centre_uv = self.uv(self.state.cursor_lps)[0]
+        self._contours = {}
+        self.update()
 
     def reset_view(self) -> None:
         self.zoom = 0.0
@@ -288,8 +296,8 @@ class SliceView(QWidget):
                 kind, name = hit
                 if kind == "landmark":
                     self.state.set_active(name)
-                self._drag = {"mode": kind, "name": name, "before": self.ctl.case.landmarks.get(name),
-                              "moved": False}  # fmt: skip
+                before = self.ctl.case.landmarks.get(name) if kind == "landmark" else self.ctl.case.guides.points[name]
+                self._drag = {"mode": kind, "name": name, "before": before, "moved": False}
             elif self.state.placing and self.state.active_landmark:
                 name = self.state.active_landmark
                 self.ctl.move_landmark(name, self.snap(self.to_lps(x, y)))
@@ -337,7 +345,7 @@ class SliceView(QWidget):
         if d["mode"] == "landmark" and d["moved"]:
             self.ctl.move_landmark(d["name"], self.snap(self.to_lps(x, y)), before=d["before"])
         elif d["mode"] == "guide" and d["moved"]:
-            self.ctl.move_guide(d["name"], self.to_lps(x, y))
+            self.ctl.move_guide(d["name"], self.to_lps(x, y), before=d["before"].copy())
         elif d["mode"] == "landmark":
             lm = self.ctl.case.landmarks[d["name"]]
             if lm.point_lps is not None:

@@ -21,6 +21,7 @@ class ViewerState(QObject):
     activeLandmarkChanged = pyqtSignal()
     layersChanged = pyqtSignal()
     placingChanged = pyqtSignal()
+    centreRequested = pyqtSignal()  # every view: bring the cursor to its middle
 
     def __init__(self) -> None:
         super().__init__()
@@ -42,6 +43,11 @@ class ViewerState(QObject):
         if (window, level) != (self.window, self.level):
             self.window, self.level = window, float(level)
             self.windowLevelChanged.emit()
+
+    def centre_on(self, point_lps) -> None:
+        """Move the cursor to `point_lps` and have every view centre it (selecting a landmark does this)."""
+        self.set_cursor(point_lps)
+        self.centreRequested.emit()
 
     def set_active(self, name: str | None) -> None:
         if name != self.active_landmark:

@@ -56,8 +56,11 @@ class View3D(QWidget):
         state.layersChanged.connect(self.update_layers)
         state.activeLandmarkChanged.connect(self.update_landmarks)
         state.cursorChanged.connect(self.update_cursor)
-        # Beside the camera's own handling (a click without a drag leaves the camera where it is).
-        self.plotter.iren.add_observer("LeftButtonPressEvent", self._on_press)
+        state.centreRequested.connect(self.centre_cursor)
+        # Placing a landmark, and dragging a guide over the skull, take the left button from the camera: a Qt event
+        # filter sees the press first and keeps it from VTK when it is ours.
+        self._guide_drag: str | None = None
+        self.plotter.interactor.installEventFilter(self)
 
     # --- scene ----------------------------------------------------------------------------------------------
     def rebuild(self) -> None:
@@ -180,6 +183,11 @@ class View3D(QWidget):
         if render:
             self.request_render()
 
+    def centre_cursor(self) -> None:
+        self.plotter.camera.focal_point = self.state.cursor_lps.tolist()
+        self.plotter.reset_camera_clipping_range()
+        self.request_render()
+
     def front(self) -> None:
         """The camera on the head's front (the frontal view of the skull the guides are drawn on)."""
         s = self.ctl.case.surfaces
@@ -200,21 +208,74 @@ class View3D(QWidget):
         self.render_s.append(time.perf_counter() - t)
 
     # --- picking --------------------------------------------------------------------------------------------
-    def _on_press(self, iren, event) -> None:
-        if not (self.state.placing and self.state.active_landmark) or "skull" not in self.actors:
-            return
+    def _display(self, x: float, y: float) -> tuple[float, float]:
+        """VTK display coordinates (origin bottom left, device pixels) of a Qt position in the interactor."""
+        w = self.plotter.interactor
+        r = w.devicePixelRatioF()
+        return x * r, (w.height() - y) * r
+
+    def pick_skull(self, x: float, y: float) -> np.ndarray | None:
+        """The skull surface point under Qt position (x, y) of the 3D view, or None."""
+        if "skull" not in self.actors:
+            return None
         from vtkmodules.vtkRenderingCore import vtkCellPicker
 
-        x, y = iren.GetEventPosition()
         picker = vtkCellPicker()
         picker.SetTolerance(0.0005)
         picker.PickFromListOn()
         picker.AddPickList(self.actors["skull"])
-        if picker.Pick(x, y, 0, self.plotter.renderer):
-            point = np.array(picker.GetPickPosition())
-            name = self.state.active_landmark
-            self.ctl.move_landmark(name, point)
-            self.state.set_cursor(point)
+        dx, dy = self._display(x, y)
+        if picker.Pick(dx, dy, 0, self.plotter.renderer):
+            return np.array(picker.GetPickPosition())
+        return None
+
+    def guide_at(self, x: float, y: float, tol_px: float = 8.0) -> str | None:
+        """The hint guide drawn within `tol_px` of Qt position (x, y)."""
+        g = self.ctl.case.guides
+        if g is None or not g.points or not self.state.layers["landmarks"][0]:
+            return None
+        ren = self.plotter.renderer
+        dx, dy = self._display(x, y)
+        best = None
+        for name, p in g.points.items():
+            ren.SetWorldPoint(*p, 1.0)
+            ren.WorldToDisplay()
+            px, py, _ = ren.GetDisplayPoint()
+            d = float(np.hypot(px - dx, py - dy))
+            if d <= tol_px and (best is None or d < best[0]):
+                best = (d, name)
+        return None if best is None else best[1]
+
+    def eventFilter(self, obj, event) -> bool:  # noqa: N802 - Qt's name
+        from PyQt6.QtCore import QEvent, Qt
+
+        kind = event.type()
+        if kind == QEvent.Type.MouseButtonPress and event.button() == Qt.MouseButton.LeftButton:
+            x, y = event.position().x(), event.position().y()
+            if self.state.placing and self.state.active_landmark:
+                point = self.pick_skull(x, y)
+                if point is not None:
+                    self.ctl.move_landmark(self.state.active_landmark, point)
+                    self.state.set_cursor(point)
+                    return True
+            name = self.guide_at(x, y)
+            if name is not None:
+                self._guide_drag = name
+                self._guide_before = self.ctl.case.guides.points[name].copy()
+                return True
+        elif kind == QEvent.Type.MouseMove and self._guide_drag is not None:
+            point = self.pick_skull(event.position().x(), event.position().y())
+            if point is not None:
+                self.ctl.move_guide(self._guide_drag, point, final=False)
+                self.update_landmarks()
+            return True
+        elif kind == QEvent.Type.MouseButtonRelease and self._guide_drag is not None:
+            name, self._guide_drag = self._guide_drag, None
+            point = self.pick_skull(event.position().x(), event.position().y())
+            self.ctl.move_guide(name, point if point is not None else self.ctl.case.guides.points[name],
+                                before=self._guide_before)
+            return True
+        return super().eventFilter(obj, event)
 
     def close(self) -> bool:
         self.plotter.close()

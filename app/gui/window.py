@@ -141,6 +141,12 @@ class MainWindow(QMainWindow):
             view.addAction(f"Window/level: {name} ({w:g}/{l_:g})",
                            lambda w=w, l_=l_: self.state.set_window_level(w, l_))
         view.addSeparator()
+        for layer in self.state.layers:
+            action = view.addAction(f"Show {layer}")
+            action.setCheckable(True)
+            action.setChecked(self.state.layers[layer][0])
+            action.toggled.connect(lambda on, n=layer: self.state.set_layer(n, shown=on))
+        view.addSeparator()
         view.addAction("3D: front of the head", self.view3d.front)
         view.addAction("Four views", lambda: self.toggle_maximised(None))
 

@@ -329,3 +329,62 @@ def test_an_empty_window_offers_open_and_ctrl_q_quits(qapp, qtbot):
     qtbot.waitUntil(w.isActiveWindow, timeout=5_000)
     qtbot.keyClick(w, Qt.Key.Key_Q, Qt.KeyboardModifier.ControlModifier)
     qtbot.waitUntil(lambda: not w.isVisible(), timeout=5_000)
+
+
+def test_selecting_a_landmark_in_the_palette_centres_every_view_on_it(window, qtbot):
+    palette = window.modules["landmarks"]
+    window.tabs.setCurrentIndex(0)
+    target = window.ctl.case.landmarks["me"].point_lps
+    rect = palette.tree.visualItemRect(palette.items["me"])
+    palette.tree.scrollToItem(palette.items["me"])
+    rect = palette.tree.visualItemRect(palette.items["me"])
+    qtbot.mouseClick(palette.tree.viewport(), Qt.MouseButton.LeftButton, pos=rect.center())
+    assert window.state.active_landmark == "me"
+    np.testing.assert_allclose(window.state.cursor_lps, target)
+    for view in window.views.values():
+        x, y = view.to_screen(view.uv(target))[0]
+        assert abs(x - view.width() / 2) < 1 and abs(y - view.height() / 2) < 1, view.plane.name
+    # Hiding a layer (View menu, Comparison panel) hides it in the 3D view.
+    window.state.set_layer("skin", shown=False)
+    assert window.view3d.actors["skin"].GetVisibility() == 0
+    window.state.set_layer("skin", shown=True)
+
+
+def test_a_guide_dragged_over_the_skull_in_the_frontal_3d_view_moves_the_nose(window, qtbot):
+    """The hint guides (paper Fig. 7) in the 3D view's front of the skull: dragged over the bone, the nose wing
+    that the aperture guide sets follows; undo puts it back."""
+    ctl, view = window.ctl, window.view3d
+    ctl.import_guides(SAMPLE / "guides.json")
+    assert ctl.wait(60)
+    for layer in ("skin", "reconstruction"):  # look at the skull itself
+        window.state.set_layer(layer, shown=False)
+    view.front()
+    name = "nasal_aperture_L"
+    start = ctl.case.guides.points[name].copy()
+    al_before = ctl.case.reconstruction.skin_targets["al_L"].copy()
+    ren, w = view.plotter.renderer, view.plotter.interactor
+
+    def qt_pos(p):
+        ren.SetWorldPoint(*p, 1.0)
+        ren.WorldToDisplay()
+        x, y, _ = ren.GetDisplayPoint()
+        r = w.devicePixelRatioF()
+        return QPoint(int(round(x / r)), int(round(w.height() - y / r)))
+
+    a = qt_pos(start)
+    assert view.guide_at(a.x(), a.y()) == name
+    qtbot.mousePress(w, Qt.MouseButton.LeftButton, pos=a)
+    for k in range(1, 7):
+        qtbot.mouseMove(w, a + QPoint(2 * k, 0))  # towards the patient's left (screen right in a front view)
+    qtbot.mouseRelease(w, Qt.MouseButton.LeftButton, pos=a + QPoint(12, 0))
+    moved = ctl.case.guides.points[name]
+    try:
+        assert moved[0] > start[0] + 1.0  # to the patient's left
+        assert ctl.case.skull_context().closest.query(moved[None])[0][0] < 0.5  # on the bone
+        assert ctl.case.reconstruction.skin_targets["al_L"][0] > al_before[0] + 0.5  # the nose wing followed
+        assert "move guide nasal_aperture_L" in ctl.undo.undoText()
+    finally:
+        ctl.undo.undo()
+        for layer in ("skin", "reconstruction"):
+            window.state.set_layer(layer, shown=True)
+    np.testing.assert_allclose(ctl.case.guides.points[name], start)

@@ -131,7 +131,7 @@ class LandmarksModule(Module):
         self.state.set_active(name)
         lm = self.ctl.case.landmarks.get(name)
         if lm is not None and lm.point_lps is not None:
-            self.state.set_cursor(lm.point_lps)  # selecting a landmark centres all views on it
+            self.state.centre_on(lm.point_lps)  # selecting a landmark centres all views on it
 
     def _show_active(self) -> None:
         name = self.state.active_landmark
@@ -145,8 +145,8 @@ class LandmarksModule(Module):
             self.ctl.clear_landmark(name)
 
     def _import(self) -> None:
-        path, _ = QFileDialog.getOpenFileName(self.window, "Import skull landmarks", "",
-                                              "3D Slicer markups (*.mrk.json *.json *.fcsv)")  # fmt: skip
+        path, _ = QFileDialog.getOpenFileName(self.window, "Import skull landmarks or guides", "",
+                                              "3D Slicer markups, guides (*.mrk.json *.json *.fcsv)")  # fmt: skip
         if path:
             self.window.guarded(self.ctl.import_landmarks, path)
 
