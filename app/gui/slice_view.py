@@ -64,10 +64,14 @@ class SliceView(QWidget):
         return np.stack([p @ self.plane.right, p @ self.plane.down], axis=-1)
 
     def to_screen(self, uv: np.ndarray) -> np.ndarray:
+        if self.zoom == 0.0:  # not painted yet: fit first, as the first paint will
+            self._fit()
         return (uv - self.centre_uv) * self.zoom + np.array([self.width() / 2.0, self.height() / 2.0])
 
     def to_lps(self, x: float, y: float) -> np.ndarray:
         """The LPS point under screen pixel (x, y) on the current slice."""
+        if self.zoom == 0.0:
+            self._fit()
         u, v = (np.array([x, y]) - np.array([self.width() / 2.0, self.height() / 2.0])) / self.zoom + self.centre_uv
         p = u * self.plane.right + v * self.plane.down
         p[self.plane.axis] = self.state.cursor_lps[self.plane.axis]

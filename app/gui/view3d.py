@@ -63,6 +63,10 @@ class View3D(QWidget):
         self.plotter.interactor.installEventFilter(self)
 
     # --- scene ----------------------------------------------------------------------------------------------
+    def _add(self, mesh, **kw):
+        """An actor added without drawing, and without pyvista moving the camera to frame it."""
+        return self.plotter.add_mesh(mesh, render=False, reset_camera=False, **kw)
+
     def rebuild(self) -> None:
         self.plotter.clear_actors()
         self.actors, self.meshes = {}, {}
@@ -73,9 +77,9 @@ class View3D(QWidget):
                     continue
                 poly = to_pyvista(mesh)
                 self.meshes[name] = poly
-                self.actors[name] = self.plotter.add_mesh(poly, color=colour, smooth_shading=True, specular=0.15,
+                self.actors[name] = self._add(poly, color=colour, smooth_shading=True, specular=0.15,
                                                           opacity=self.state.layers[name][1], name=name,
-                                                          pickable=name == "skull", render=False)  # fmt: skip
+                                                          pickable=name == "skull")  # fmt: skip
             centre, radius = centre_radius(s.skin if len(s.skin.faces) else s.skull)
             set_view(self.plotter, centre, radius * 0.9, "front")
         self.update_reconstruction(render=False)
@@ -95,9 +99,9 @@ class View3D(QWidget):
                 poly = to_pyvista(r.mesh)
                 self.meshes["reconstruction"] = poly
                 poly.point_data["rgb"] = plain(poly.n_points)
-                self.actors["reconstruction"] = self.plotter.add_mesh(
+                self.actors["reconstruction"] = self._add(
                     poly, scalars="rgb", rgb=True, smooth_shading=True, specular=0.15, name="reconstruction",
-                    pickable=False, render=False)
+                    pickable=False)
             else:
                 poly.points = r.mesh.vertices
                 poly.point_data["Normals"] = r.mesh.vertex_normals()
@@ -121,23 +125,22 @@ class View3D(QWidget):
                 self.plotter.remove_actor(self.actors.pop(key), render=False)
         g = self.ctl.case.guides
         if g is not None and g.points:  # the hint guides (paper Fig. 7): nasal aperture, spine, canines
-            self.actors["guides"] = self.plotter.add_mesh(pv.PolyData(np.array(list(g.points.values()))),
+            self.actors["guides"] = self._add(pv.PolyData(np.array(list(g.points.values()))),
                                                           color=(0.78, 0.47, 1.0), point_size=9, pickable=False,
-                                                          render_points_as_spheres=True, name="guides",
-                                                          render=False)  # fmt: skip
+                                                          render_points_as_spheres=True, name="guides")  # fmt: skip
         lms = [(n, lm) for n, lm in self.ctl.case.landmarks.items() if lm.defined]
         if lms:
             cloud = pv.PolyData(np.array([lm.point_lps for _, lm in lms]))
             cloud.point_data["rgb"] = np.array([confidence_colour(lm).getRgb()[:3] for _, lm in lms], np.uint8)
-            self.actors["landmarks"] = self.plotter.add_mesh(cloud, scalars="rgb", rgb=True, point_size=10,
+            self.actors["landmarks"] = self._add(cloud, scalars="rgb", rgb=True, point_size=10,
                                                              render_points_as_spheres=True, pickable=False,
-                                                             name="landmarks", render=False)  # fmt: skip
+                                                             name="landmarks")  # fmt: skip
             active = self.state.active_landmark
             lm = self.ctl.case.landmarks.get(active) if active else None
             if lm is not None and lm.defined:
-                self.actors["active"] = self.plotter.add_mesh(pv.PolyData(lm.point_lps[None]), color="white",
+                self.actors["active"] = self._add(pv.PolyData(lm.point_lps[None]), color="white",
                                                               point_size=16, pickable=False, name="active",
-                                                              render_points_as_spheres=True, render=False)
+                                                              render_points_as_spheres=True)
         self.update_layers(render=render)
 
     def update_needles(self, render: bool = True) -> None:
@@ -147,9 +150,8 @@ class View3D(QWidget):
         if needles:
             pts = np.array([p for ab in needles for p in ab])
             lines = np.hstack([[2, 2 * k, 2 * k + 1] for k in range(len(needles))])
-            self.actors["needles"] = self.plotter.add_mesh(pv.PolyData(pts, lines=lines), color=(0.47, 0.78, 1.0),
-                                                           line_width=2, pickable=False, name="needles",
-                                                           render=False)  # fmt: skip
+            self.actors["needles"] = self._add(pv.PolyData(pts, lines=lines), color=(0.47, 0.78, 1.0),
+                                                           line_width=2, pickable=False, name="needles")  # fmt: skip
         if render:
             self.request_render()
 
@@ -159,9 +161,8 @@ class View3D(QWidget):
         point = self.meshes.get("cursor")
         if point is None:
             point = self.meshes["cursor"] = pv.PolyData(self.state.cursor_lps[None].copy())
-            self.actors["cursor"] = self.plotter.add_mesh(point, color="yellow", point_size=8, name="cursor",
-                                                          render_points_as_spheres=True, pickable=False,
-                                                          render=False)  # fmt: skip
+            self.actors["cursor"] = self._add(point, color="yellow", point_size=8, name="cursor",
+                                                          render_points_as_spheres=True, pickable=False)  # fmt: skip
         else:
             point.points = self.state.cursor_lps[None].copy()
         if render:
@@ -215,19 +216,24 @@ class View3D(QWidget):
         return x * r, (w.height() - y) * r
 
     def pick_skull(self, x: float, y: float) -> np.ndarray | None:
-        """The skull surface point under Qt position (x, y) of the 3D view, or None."""
-        if "skull" not in self.actors:
+        """The skull surface point under Qt position (x, y) of the 3D view, or None: the camera's ray through the
+        pixel, cast against the skull by the same ray caster the fit uses (exact, and independent of VTK's
+        pickers and of what is drawn over the skull)."""
+        c = self.ctl.case
+        if c.surfaces is None or not len(c.surfaces.skull.faces):
             return None
-        from vtkmodules.vtkRenderingCore import vtkCellPicker
-
-        picker = vtkCellPicker()
-        picker.SetTolerance(0.0005)
-        picker.PickFromListOn()
-        picker.AddPickList(self.actors["skull"])
+        ren = self.plotter.renderer
         dx, dy = self._display(x, y)
-        if picker.Pick(dx, dy, 0, self.plotter.renderer):
-            return np.array(picker.GetPickPosition())
-        return None
+        ends = []
+        for depth in (0.0, 1.0):  # the near and the far clipping plane
+            ren.SetDisplayPoint(dx, dy, depth)
+            ren.DisplayToWorld()
+            w = np.array(ren.GetWorldPoint())
+            ends.append(w[:3] / w[3])
+        hits = c.skull_context().caster.first_hit(ends[0][None], (ends[1] - ends[0])[None])
+        if not hits.hit[0]:
+            return None
+        return hits.points(c.surfaces.skull)[0]
 
     def guide_at(self, x: float, y: float, tol_px: float = 8.0) -> str | None:
         """The hint guide drawn within `tol_px` of Qt position (x, y)."""

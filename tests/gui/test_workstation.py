@@ -388,3 +388,45 @@ def test_a_guide_dragged_over_the_skull_in_the_frontal_3d_view_moves_the_nose(wi
         for layer in ("skin", "reconstruction"):
             window.state.set_layer(layer, shown=True)
     np.testing.assert_allclose(ctl.case.guides.points[name], start)
+
+
+def test_driving_the_case_updates_the_widgets(window, qtbot):
+    ctl, palette, axial = window.ctl, window.modules["landmarks"], window.views["axial"]
+    me = ctl.case.landmarks["me"]
+    window.state.set_cursor(me.point_lps)
+    n_painted = axial.painted[0]
+    ctl.clear_landmark("me")
+    try:
+        assert palette.items["me"].text(1) == "pending" and palette.items["me"].font(0).bold()  # next pending
+        assert "next pending: <b>me</b>" in palette.review.text()
+        assert "me" not in axial.landmark_points()[0]
+        qtbot.waitUntil(lambda: axial.painted[0] > n_painted, timeout=5_000)  # and the view repainted
+    finally:
+        ctl.undo.undo()
+    assert palette.items["me"].text(1) == "placed" and "me" in axial.landmark_points()[0]
+
+
+def test_a_click_on_the_skull_in_the_3d_view_places_the_landmark(window, qtbot):
+    ctl, view, state = window.ctl, window.view3d, window.state
+    before = ctl.case.landmarks["fe_L"].point_lps.copy()
+    state.set_active("fe_L")  # (selecting a landmark centres the views on it: before the camera is set)
+    for layer in ("skin", "reconstruction"):
+        state.set_layer(layer, shown=False)
+    view.front()
+    target = ctl.case.landmarks["g"].point_lps + np.array([15.0, 0.0, 10.0])  # forehead, left of glabella
+    target = ctl.case.skull_context().closest.query(target[None])[1][0]  # on the bone
+    ren, w = view.plotter.renderer, view.plotter.interactor
+    ren.SetWorldPoint(*target, 1.0)
+    ren.WorldToDisplay()
+    x, y, _ = ren.GetDisplayPoint()
+    state.set_placing(True)
+    try:
+        px, py = int(round(x)), int(round(w.height() - y))
+        qtbot.mouseClick(w, Qt.MouseButton.LeftButton, pos=QPoint(px, py))
+        placed = ctl.case.landmarks["fe_L"].point_lps
+        assert np.linalg.norm(placed - target) < 2.0  # the pixel's footprint on the bone, seen from the front
+    finally:
+        state.set_placing(False)
+        ctl.move_landmark("fe_L", before)
+        for layer in ("skin", "reconstruction"):
+            state.set_layer(layer, shown=True)

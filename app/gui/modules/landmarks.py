@@ -137,7 +137,10 @@ class LandmarksModule(Module):
         name = self.state.active_landmark
         item = self.items.get(name) if name else None
         if item is not None and not item.isSelected():
+            # Made active elsewhere (a click on it in a view): show it, without centring the views on it.
+            self.tree.blockSignals(True)
             self.tree.setCurrentItem(item)
+            self.tree.blockSignals(False)
 
     def _delete(self) -> None:
         name = self.state.active_landmark
