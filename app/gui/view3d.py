@@ -256,6 +256,9 @@ class View3D(QWidget):
         from PyQt6.QtCore import QEvent, Qt
 
         kind = event.type()
+        if kind == QEvent.Type.MouseButtonDblClick and event.button() == Qt.MouseButton.LeftButton:
+            self.maximizeRequested.emit()  # as in the slice views (VTK would take it as two clicks)
+            return True
         if kind == QEvent.Type.MouseButtonPress and event.button() == Qt.MouseButton.LeftButton:
             x, y = event.position().x(), event.position().y()
             if self.state.placing and self.state.active_landmark:
