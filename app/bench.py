@@ -453,7 +453,8 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     for k, v in result["ratios"].items():
         print(f"  {k:<32}{v:>10.2f}x")
     print(f"memory: volume {memory['volume']} MB, load peak {memory['load_peak']} MB "
-          f"(limit {memory['load_peak_limit']} MB)")  # fmt: skip
+          f"(limit {memory['load_peak_limit']} MB)"
+          + (f"; workstation peak RSS {memory['gui.gui_peak_rss']} MB" if "gui.gui_peak_rss" in memory else ""))
     print(f"targets: pipeline_total <= {TARGETS['pipeline_total_s_max']} s -> "
           f"{'met' if seconds['pipeline_total'] <= TARGETS['pipeline_total_s_max'] else 'MISSED'}; "
           f"isosurface_vs_skimage >= {TARGETS['isosurface_vs_skimage_min']} -> "

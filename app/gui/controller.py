@@ -234,16 +234,12 @@ class CaseController(QObject):
 
     def _apply_landmark(self, lm: Landmark, *, save: bool = True) -> None:
         case = self.case
-        if lm.defined:
-            if self.busy is None and case.reconstruction is not None:
-                self.refit(lambda: steps.refit(case, lm.name, lm.point_lps))
+        case.set_landmark(lm)  # exactly as given (an undo back to an automatic point keeps its confidence)
+        if self.busy is None and case.reconstruction is not None:
+            if lm.defined:
+                self.refit(lambda: steps.refit(case, lm.name))  # the live path: tens of ms
             else:
-                case.place_landmark(lm.name, lm.point_lps, reason=lm.reason)
-        else:
-            case.landmarks[lm.name] = lm
-            case._bump("landmarks")
-        if lm.status == "automatic":  # undo back to the automatic point keeps its confidence
-            case.landmarks[lm.name] = lm
+                self.fit()  # one landmark fewer: a full fit, in the background
         self.landmarksChanged.emit()
         if save:
             self.schedule_save()
@@ -263,10 +259,7 @@ class CaseController(QObject):
     def _apply_guide(self, name: str, point, *, save: bool = True) -> None:
         case = self.case
         if point is None:
-            pts = dict(case.guides.points)
-            pts.pop(name, None)
-            case.guides.points = pts
-            case._bump("guides")
+            case.remove_guide(name)
         elif self.busy is None and case.reconstruction is not None:
             self.refit(lambda: steps.refit(case, guide=name, guide_point_lps=point))
         else:

@@ -37,8 +37,7 @@ from .provenance import hash_input, sha256_file
 #: automatic detector and not touched since, or known to be absent from the scan.
 STATUSES = ("pending", "placed", "automatic", "undefined")
 
-#: The kinds of input an edit can change, and what each derived product depends on.
-INPUTS = ("input", "landmarks", "guides", "table", "fit", "truth")
+#: What each derived product depends on, among the kinds of input an edit can change (:meth:`Case.state_key`).
 DEPENDS = {
     "surfaces": ("input",),
     "detection": ("input",),
@@ -164,6 +163,7 @@ class Case:
         self._revision = {"landmarks": 0, "guides": 0}
         self._made: dict[str, dict[str, int]] = {}
         self._skull_context: tuple[int, SkullContext] | None = None
+        self.volume_key: tuple | None = None  # (input, series) the volume was read from
 
     @classmethod
     def open(cls, input_path: str | Path, **choices: Any) -> Case:
@@ -192,9 +192,11 @@ class Case:
         """Record that `product` was just computed from the current inputs (called by the steps)."""
         self._made[product] = {k: self.state_key(k) for k in DEPENDS[product]}
 
-    def is_current(self, product: str) -> bool:
+    def is_current(self, product: str, kinds: tuple[str, ...] | None = None) -> bool:
+        """Whether `product` was made from the current inputs (of `kinds` only, if given)."""
         made = self._made.get(product)
-        return made is not None and all(self.state_key(k) == v for k, v in made.items())
+        return made is not None and all(self.state_key(k) == v for k, v in made.items()
+                                        if kinds is None or k in kinds)  # fmt: skip
 
     def stale(self) -> list[str]:
         """The products that exist but were made from inputs edited since."""
@@ -224,6 +226,12 @@ class Case:
         """Place or move skull landmark `name` (status ``placed``; any automatic confidence is dropped)."""
         self._known(name)
         self.landmarks[name] = Landmark(name, np.asarray(point_lps, float), "placed", None, reason)
+        self._bump("landmarks")
+
+    def set_landmark(self, landmark: Landmark) -> None:
+        """Replace one skull landmark as it is (any status: an undo puts an automatic one back as it was)."""
+        self._known(landmark.name)
+        self.landmarks[landmark.name] = landmark
         self._bump("landmarks")
 
     def clear_landmark(self, name: str, *, undefined: bool = False) -> None:
@@ -272,6 +280,12 @@ class Case:
         self.guides = Guides(points, "edited by the examiner", info)
         self.guides_source = {**self.guides_source, "edited": True}
         self._bump("guides")
+
+    def remove_guide(self, name: str) -> None:
+        if self.guides is not None and name in self.guides.points:
+            points = {k: v for k, v in self.guides.points.items() if k != name}
+            self.guides = Guides(points, self.guides.source, dict(self.guides.info))
+            self._bump("guides")
 
     def _known(self, name: str) -> None:
         if name not in self.landmarks:

@@ -51,11 +51,11 @@ def load(case: Case, *, progress: Progress | None = None, cancel: CancelToken | 
     if case.input is None:
         raise StepError("the case has no input CT; open a DICOM folder or a volume file first")
     key = (case.input, case.extract_choice.series_uid)
-    if case.volume is not None and getattr(case, "_volume_key", None) == key:
+    if case.volume is not None and case.volume_key == key:
         return case.volume
     t0 = time.perf_counter()
     volume = load_volume(case.input, series_uid=case.extract_choice.series_uid, progress=monitor(progress, cancel))
-    case.volume, case._volume_key = volume, key
+    case.volume, case.volume_key = volume, key
     case.field_of_view = FieldOfView.of(volume)
     case.axes_known = bool(volume.meta.get("orientation_known", True))
     case.input_record = None  # the hash of a detached header lists the data files the volume names
@@ -152,22 +152,24 @@ def fit(case: Case, *, progress: Progress | None = None, cancel: CancelToken | N
 def refit(case: Case, landmark: str | None = None, skull_point_lps: np.ndarray | None = None, *,
           guide: str | None = None, guide_point_lps: np.ndarray | None = None) -> Reconstruction:  # fmt: skip
     """Move one skull landmark (or one guide point) and refit fast (tens of ms): the moved landmark's target is
-    recomputed and the hints and the last warp redone (:func:`facerecon.fitting.reconstruct.refit`). Falls back
-    to a full :func:`fit` when there is no current reconstruction to start from, or the landmark is new to it.
+    recomputed and the hints and the last warp redone (:func:`facerecon.fitting.reconstruct.refit`). Without
+    `skull_point_lps` the landmark is taken where the case has it (after an edit made otherwise, e.g. an undo).
+    Falls back to a full :func:`fit` when there is no current reconstruction to start from, or the landmark is
+    new to it or no longer placed.
     """
-    if landmark is not None:
+    if landmark is not None and skull_point_lps is not None:
         case.place_landmark(landmark, skull_point_lps)
     if guide is not None:
         case.move_guide(guide, guide_point_lps)
     result = case.reconstruction
-    made = case._made.get("reconstruction", {})
-    others_current = all(case.state_key(k) == made.get(k) for k in ("input", "table", "fit"))
+    others_current = case.is_current("reconstruction", ("input", "table", "fit"))
+    lm = case.landmarks.get(landmark) if landmark is not None else None
     if (result is None or result.hint_base is None or not others_current
-            or (landmark is not None and landmark not in result.hint_base.pair_names)):  # fmt: skip
+            or (landmark is not None and (landmark not in result.hint_base.pair_names or not lm.defined))):
         return fit(case)
     t0 = time.perf_counter()
     result = refit_core(result, case.skull_context(), case.reconstruct_options(), case.guides, landmark=landmark,
-                        skull_point_lps=skull_point_lps)  # fmt: skip
+                        skull_point_lps=None if lm is None else lm.point_lps)  # fmt: skip
     case.reconstruction = result
     case.mark_made("reconstruction")
     _timed(case, "refit", t0)
