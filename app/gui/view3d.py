@@ -59,7 +59,7 @@ class View3D(QWidget):
         state.centreRequested.connect(self.centre_cursor)
         # Placing a landmark, and dragging a guide over the skull, take the left button from the camera: a Qt event
         # filter sees the press first and keeps it from VTK when it is ours.
-        self._guide_drag: str | None = None
+        self._drag: tuple[str, str, object] | None = None  # (landmark | guide, name, its state when grabbed)
         self.plotter.interactor.installEventFilter(self)
 
     # --- scene ----------------------------------------------------------------------------------------------
@@ -235,22 +235,41 @@ class View3D(QWidget):
             return None
         return hits.points(c.surfaces.skull)[0]
 
-    def guide_at(self, x: float, y: float, tol_px: float = 8.0) -> str | None:
-        """The hint guide drawn within `tol_px` of Qt position (x, y)."""
-        g = self.ctl.case.guides
-        if g is None or not g.points or not self.state.layers["landmarks"][0]:
+    def point_at(self, x: float, y: float, tol_px: float = 8.0) -> tuple[str, str] | None:
+        """The landmark or hint guide drawn within `tol_px` of Qt position (x, y): ("landmark" | "guide", name).
+        Only points on the camera's side of the skull count (the first skull hit along the pixel's ray lies
+        within 3 mm of them), so a landmark behind the head is not grabbed through it."""
+        if not self.state.layers["landmarks"][0]:
             return None
+        c = self.ctl.case
+        candidates = [("landmark", n, lm.point_lps) for n, lm in c.landmarks.items() if lm.defined]
+        if c.guides is not None:
+            candidates += [("guide", n, p) for n, p in c.guides.points.items()]
         ren = self.plotter.renderer
         dx, dy = self._display(x, y)
         best = None
-        for name, p in g.points.items():
+        for kind, name, p in candidates:
             ren.SetWorldPoint(*p, 1.0)
             ren.WorldToDisplay()
             px, py, _ = ren.GetDisplayPoint()
             d = float(np.hypot(px - dx, py - dy))
             if d <= tol_px and (best is None or d < best[0]):
-                best = (d, name)
-        return None if best is None else best[1]
+                best = (d, kind, name, p)
+        if best is None:
+            return None
+        hit = self.pick_skull(x, y)
+        if hit is not None and np.linalg.norm(hit - best[3]) > 3.0 and self._behind(best[3], hit):
+            return None
+        return best[1], best[2]
+
+    def guide_at(self, x: float, y: float, tol_px: float = 8.0) -> str | None:
+        """The hint guide drawn within `tol_px` of Qt position (x, y)."""
+        hit = self.point_at(x, y, tol_px)
+        return hit[1] if hit is not None and hit[0] == "guide" else None
+
+    def _behind(self, point: np.ndarray, hit: np.ndarray) -> bool:
+        camera = np.array(self.plotter.camera.position)
+        return float(np.linalg.norm(point - camera)) > float(np.linalg.norm(hit - camera))
 
     def eventFilter(self, obj, event) -> bool:  # noqa: N802 - Qt's name
         from PyQt6.QtCore import QEvent, Qt
@@ -261,28 +280,41 @@ class View3D(QWidget):
             return True
         if kind == QEvent.Type.MouseButtonPress and event.button() == Qt.MouseButton.LeftButton:
             x, y = event.position().x(), event.position().y()
-            if self.state.placing and self.state.active_landmark:
+            grabbed = self.point_at(x, y)
+            active = self.state.active_landmark
+            if self.state.placing and active and grabbed != ("landmark", active):
                 point = self.pick_skull(x, y)
                 if point is not None:
-                    self.ctl.move_landmark(self.state.active_landmark, point)
+                    self.ctl.move_landmark(active, point)
                     self.state.set_cursor(point)
                     return True
-            name = self.guide_at(x, y)
-            if name is not None:
-                self._guide_drag = name
-                self._guide_before = self.ctl.case.guides.points[name].copy()
+            if grabbed is not None:
+                what, name = grabbed
+                if what == "landmark":
+                    self.state.set_active(name)
+                c = self.ctl.case
+                before = c.landmarks[name] if what == "landmark" else c.guides.points[name].copy()
+                self._drag = (what, name, before)
                 return True
-        elif kind == QEvent.Type.MouseMove and self._guide_drag is not None:
+        elif kind == QEvent.Type.MouseMove and self._drag is not None:
+            what, name, _ = self._drag
             point = self.pick_skull(event.position().x(), event.position().y())
-            if point is not None:
-                self.ctl.move_guide(self._guide_drag, point, final=False)
+            if point is not None:  # along the skull's surface, as the mouse goes
+                if what == "landmark":
+                    self.ctl.move_landmark(name, point, final=False)
+                else:
+                    self.ctl.move_guide(name, point, final=False)
                 self.update_landmarks()
             return True
-        elif kind == QEvent.Type.MouseButtonRelease and self._guide_drag is not None:
-            name, self._guide_drag = self._guide_drag, None
+        elif kind == QEvent.Type.MouseButtonRelease and self._drag is not None:
+            (what, name, before), self._drag = self._drag, None
             point = self.pick_skull(event.position().x(), event.position().y())
-            self.ctl.move_guide(name, point if point is not None else self.ctl.case.guides.points[name],
-                                before=self._guide_before)
+            if what == "landmark":
+                here = self.ctl.case.landmarks[name].point_lps
+                self.ctl.move_landmark(name, point if point is not None else here, before=before)
+            else:
+                self.ctl.move_guide(name, point if point is not None else self.ctl.case.guides.points[name],
+                                    before=before)
             return True
         return super().eventFilter(obj, event)
 

@@ -430,3 +430,34 @@ def test_a_click_on_the_skull_in_the_3d_view_places_the_landmark(window, qtbot):
         ctl.move_landmark("fe_L", before)
         for layer in ("skin", "reconstruction"):
             state.set_layer(layer, shown=True)
+
+
+def test_a_landmark_dragged_in_the_3d_view_slides_over_the_bone(window, qtbot):
+    ctl, view, state = window.ctl, window.view3d, window.state
+    for layer in ("skin", "reconstruction"):
+        state.set_layer(layer, shown=False)
+    state.set_active("n")
+    view.front()
+    start = ctl.case.landmarks["n"].point_lps.copy()
+    ren, w = view.plotter.renderer, view.plotter.interactor
+    ren.SetWorldPoint(*start, 1.0)
+    ren.WorldToDisplay()
+    x, y, _ = ren.GetDisplayPoint()
+    a = QPoint(int(round(x)), int(round(w.height() - y)))
+    try:
+        assert view.point_at(a.x(), a.y()) == ("landmark", "n")
+        camera = view.plotter.camera.position
+        qtbot.mousePress(w, Qt.MouseButton.LeftButton, pos=a)
+        for k in range(1, 6):
+            qtbot.mouseMove(w, a + QPoint(0, -2 * k))  # up the forehead
+        qtbot.mouseRelease(w, Qt.MouseButton.LeftButton, pos=a + QPoint(0, -10))
+        moved = ctl.case.landmarks["n"].point_lps
+        assert moved[2] > start[2] + 1.0  # superior
+        assert ctl.case.skull_context().closest.query(moved[None])[0][0] < 0.5  # on the bone
+        assert view.plotter.camera.position == camera  # the drag did not turn the camera
+        assert "move n" in ctl.undo.undoText()
+    finally:
+        ctl.undo.undo()
+        for layer in ("skin", "reconstruction"):
+            state.set_layer(layer, shown=True)
+    np.testing.assert_allclose(ctl.case.landmarks["n"].point_lps, start)
