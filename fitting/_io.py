@@ -11,7 +11,7 @@ def read_json_object(path: str | Path, error: type[ValueError], what: str) -> di
     """The JSON object in `path`, or `error` naming the file and the problem (missing, unreadable, not an object)."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark (Windows editors) is fine
     except FileNotFoundError:
         raise error(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -180,6 +180,19 @@ def check_exclusions(exclude: tuple[str, ...]) -> None:
         raise ReconstructionError(f"`exclude` names unknown landmarks: {', '.join(unknown)}")
 
 
+def check_options(options: ReconstructOptions) -> None:
+    """Raise if an option cannot mean anything (a radius that is not a positive number of mm, a direction that
+    is not a finite non-zero vector)."""
+    r = options.normal_radius_mm
+    if not (isinstance(r, int | float) and np.isfinite(r) and 0 < r <= 50):
+        raise ReconstructionError(f"`normal_radius_mm` must be a number of mm in (0, 50], got {r!r}")
+    for name, v in options.direction_overrides.items():
+        a = np.asarray(v, float)
+        if a.shape != (3,) or not np.all(np.isfinite(a)) or not np.any(a):
+            raise ReconstructionError(f"`direction_overrides` for {name!r} must be 3 finite numbers, not all zero; "
+                                      f"got {v!r}")  # fmt: skip
+
+
 def reconstruct(
     ctx: SkullContext,
     landmarks: LandmarkSet,
@@ -200,6 +213,7 @@ def reconstruct(
     notes: list[str] = []
     catalogue = load_catalogue()
     check_exclusions(options.exclude)
+    check_options(options)
     excluded = {i for i in skull_landmark_ids() if i in options.exclude or catalogue[i].base in options.exclude}
     ids = []
     for i in skull_landmark_ids():

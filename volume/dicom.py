@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
@@ -36,7 +37,7 @@ from pydicom.uid import (
 from pydicom.valuerep import format_number_as_ds
 
 from .errors import MissingExtraError, VolumeError
-from .model import Volume
+from .model import MAX_PIXEL_MM, MIN_PIXEL_MM, Volume, check_memory
 from .progress import Progress
 
 __all__ = ["read_dicom_series", "write_dicom_series"]
@@ -111,6 +112,8 @@ class _Scan:
     series: dict[str, _Series] = field(default_factory=dict)
     n_checked: int = 0
     non_dicom: list[str] = field(default_factory=list)
+    not_regular: list[str] = field(default_factory=list)  # pipes, sockets, devices: never opened (they can block)
+    unreadable: list[str] = field(default_factory=list)  # folders or files the user may not read
     n_dicomdir: int = 0
     non_image: Counter = field(default_factory=Counter)  # modality -> count of DICOM files without pixels
     corrupt: list[tuple[str | None, Path, str]] = field(default_factory=list)  # (series uid, file, problem)
@@ -159,9 +162,13 @@ def _functional_item(ds: Dataset, per_frame: Dataset | None, sequence: str) -> D
 def _rescale(item: Dataset | None) -> tuple[float, float, bool, str | None]:
     if item is None or ("RescaleSlope" not in item and "RescaleIntercept" not in item):
         return 1.0, 0.0, False, None
-    try:
-        slope = float(item.get("RescaleSlope", 1.0) or 1.0)
-        intercept = float(item.get("RescaleIntercept", 0.0) or 0.0)
+    def value(keyword: str, default: float) -> float:
+        v = item.get(keyword, default)
+        return default if v is None or (isinstance(v, str | bytes) and not v.strip()) else float(v)
+
+    try:  # an empty element takes the default; a 0 slope is refused below (it was read as 1)
+        slope = value("RescaleSlope", 1.0)
+        intercept = value("RescaleIntercept", 0.0)
     except (TypeError, ValueError):
         return (
             1.0,
@@ -245,6 +252,10 @@ def _frames_of(ds: Dataset, path: Path, name: str) -> list[_Frame]:
         position, p1 = _numbers(position_item, "ImagePositionPatient", 3)
         orientation, p2 = _numbers(orientation_item, "ImageOrientationPatient", 6)
         spacing, p3 = _numbers(spacing_item, "PixelSpacing", 2)
+        if spacing is not None and not np.all((spacing >= MIN_PIXEL_MM) & (spacing <= MAX_PIXEL_MM)):
+            p3 = (f"PixelSpacing {spacing.tolist()} mm is outside {MIN_PIXEL_MM:g}-{MAX_PIXEL_MM:g} mm "
+                  "(no CT has such pixels: a damaged header)")  # fmt: skip
+            spacing = None
         slope, intercept, has_rescale, p4 = _rescale(rescale_item)
         frame = _Frame(
             index=index,
@@ -288,11 +299,27 @@ def _is_image_sop_class(uid: str) -> bool:
 
 def _scan_folder(folder: Path, progress: Progress | None) -> _Scan:
     paths: list[Path] = []
-    for root, dirs, files in os.walk(folder):
+    unreadable: list[str] = []
+    not_regular: list[str] = []
+
+    def walk_error(exc: OSError) -> None:
+        unreadable.append(f"{Path(exc.filename).relative_to(folder).as_posix() or '.'} ({exc.strerror})")
+
+    for root, dirs, files in os.walk(folder, onerror=walk_error):
         dirs.sort()
-        paths.extend(Path(root) / f for f in sorted(files))
+        for f in sorted(files):
+            p = Path(root) / f
+            try:
+                regular = stat.S_ISREG(p.stat().st_mode)  # stat never blocks; opening a named pipe would
+            except OSError as exc:
+                unreadable.append(f"{p.relative_to(folder).as_posix()} ({exc.strerror})")
+                continue
+            if regular:
+                paths.append(p)
+            else:
+                not_regular.append(p.relative_to(folder).as_posix())
     paths.sort()
-    scan = _Scan(n_checked=len(paths))
+    scan = _Scan(n_checked=len(paths), not_regular=not_regular, unreadable=unreadable)
     step = max(1, len(paths) // 20)
     for n, path in enumerate(paths, 1):
         if progress is not None and (n % step == 0 or n == len(paths)):
@@ -658,6 +685,20 @@ class _PixelReader:
         """Stored values of `frame`, shape (rows, cols)."""
         self._check_decoder(frame)
         ds = self._dataset(frame)
+        if not frame.transfer_syntax.is_encapsulated:
+            # Native pixel data must be exactly Rows x Columns x frames samples (plus one pad byte): with more,
+            # pydicom only warns and reads the image sheared (Columns edited, say).
+            n = int(ds.get("NumberOfFrames", 1) or 1)
+            bits = int(ds.get("BitsAllocated", 16) or 16)
+            expected = frame.rows * frame.cols * n * bits // 8
+            got = len(ds.PixelData)
+            if got < expected:
+                raise VolumeError(frame.path, f"truncated or corrupt DICOM file: the pixel data has {got} of the "
+                                              f"{expected} bytes Rows {frame.rows} x Columns {frame.cols} need")
+            if got > expected + 1:
+                raise VolumeError(frame.path, f"Rows {frame.rows} x Columns {frame.cols} x {n} frame(s) at "
+                                              f"{bits} bits need {expected} bytes of pixel data, the file has "
+                                              f"{got}: Rows, Columns or BitsAllocated disagree with the data")
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
@@ -703,7 +744,9 @@ def _fill(
     shape = (n_out, frames[0].rows, frames[0].cols)
     integral = all(f.slope == 1.0 and float(f.intercept).is_integer() for f in frames)
     interpolating = plan.interpolating
-    out = np.empty(shape, dtype=np.int16 if integral and not interpolating else np.float32)
+    dtype = np.int16 if integral and not interpolating else np.float32
+    check_memory(frames[0].path.parent, shape, np.dtype(dtype).itemsize, "the series")
+    out = np.empty(shape, dtype=dtype)
     pad_mask: np.ndarray | None = None  # only without interpolation; with it, padding travels as NaN
     every = max(1, n_out // 40)
     cache: dict[int, np.ndarray] = {}
@@ -876,6 +919,10 @@ def read_dicom_series(
     if scan.non_dicom:
         shown = ", ".join(scan.non_dicom[:3]) + (" ..." if len(scan.non_dicom) > 3 else "")
         notes.append(f"skipped {len(scan.non_dicom)} non-DICOM file(s) of {scan.n_checked} checked: {shown}")
+    for what, items in (("entries that are not regular files (pipes, sockets, devices)", scan.not_regular),
+                        ("entries that cannot be read", scan.unreadable)):  # fmt: skip
+        if items:
+            notes.append(f"skipped {len(items)} {what}: {', '.join(items[:3])}" + (" ..." if len(items) > 3 else ""))
     if scan.non_image:
         kinds = ", ".join(f"{n} {m}" for m, n in sorted(scan.non_image.items()))
         notes.append(f"ignored DICOM files without image data ({kinds})")

@@ -58,3 +58,15 @@ def atomic_write_bytes(path: str | Path, chunks: Iterable[bytes]) -> None:
     with atomic_path(path) as tmp, tmp.open("wb") as fh:
         for chunk in chunks:
             fh.write(chunk)
+
+
+def readable(name: object) -> str:
+    """`name` (a path, or text holding one) fit to show and to store as text: a file name that the locale could
+    not decode (Python keeps its bytes as surrogates, e.g. ``Sch\\udcc3\\udca4del`` under LANG=C) is decoded as
+    UTF-8, and whatever is still undecodable shows as U+FFFD."""
+    text = str(name)
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        return os.fsencode(text).decode("utf-8", "replace")

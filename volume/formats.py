@@ -23,6 +23,7 @@ import gzip
 import math
 import os
 import re
+import stat
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -33,7 +34,7 @@ import numpy as np
 
 from .errors import VolumeError
 from .files import atomic_path
-from .model import Volume
+from .model import Volume, check_memory
 
 __all__ = ["read_metaimage", "read_nrrd", "read_nifti", "write_metaimage", "write_nrrd", "write_nifti"]
 
@@ -67,6 +68,9 @@ class _Piece:
 
 def _open_data(header: Path, piece: _Piece) -> IO[bytes]:
     try:
+        if not piece.is_header and not stat.S_ISREG(piece.file.stat().st_mode):
+            raise VolumeError(header, f"data file {piece.file.name} is not a regular file (a named pipe or a device "
+                                      "would block the read): give the data as a file")  # fmt: skip
         return piece.file.open("rb")
     except FileNotFoundError:
         raise VolumeError(
@@ -122,6 +126,10 @@ def _fill_raw(header: Path, piece: _Piece, fh: IO[bytes], dest: memoryview, wher
         got += n
     if got < need:
         raise VolumeError(header, f"{where} is truncated: expected {need} bytes, found {got}")
+    rest = size - fh.tell()
+    if rest > 0:  # more data than the header's sizes: read as they say, the image would come out sheared
+        raise VolumeError(header, f"{where} holds {rest} bytes more than the header's sizes give ({need}): the "
+                                  "sizes (DimSize / sizes) or the element type disagree with the data")  # fmt: skip
     return []
 
 
@@ -215,6 +223,7 @@ def _read_pieces(
     if n_values % len(pieces):
         raise VolumeError(header, f"{n_values} samples cannot be split evenly over {len(pieces)} data files")
     per = n_values // len(pieces)
+    check_memory(header, (n_values,), np.dtype(dtype).itemsize)  # before: np.empty may succeed lazily and swap
     try:
         flat = np.empty(n_values, dtype=dtype)
     except (MemoryError, ValueError) as exc:
@@ -925,21 +934,23 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
 
 
-def _nifti_image(path: Path, fileobj: IO[bytes], nib: Any) -> Any:
-    """Parse the NIfTI-1/-2 header from an open (possibly gunzipping) file; the data stay unread."""
+def _nifti_image(path: Path, fileobj: IO[bytes], nib: Any) -> tuple[Any, np.ndarray]:
+    """Parse the NIfTI-1/-2 header from an open (possibly gunzipping) file; the data stay unread. Returns the
+    image and the header's own pixdim[1:4] as stored (nibabel "fixes" zeros and NaN on reading)."""
     try:
-        head = fileobj.read(348)
+        head = fileobj.read(540)
         fileobj.seek(0)
         sizes = (int.from_bytes(head[:4], "little"), int.from_bytes(head[:4], "big"))
+        order = "<" if sizes[0] in (348, 540) else ">"
         # Check the magic here: nibabel would print its header "fixes" for a non-NIfTI file before failing.
-        if 348 in sizes and len(head) == 348 and head[344:348] == b"n+1\0":
-            cls = nib.Nifti1Image
+        if 348 in sizes and len(head) >= 348 and head[344:348] == b"n+1\0":
+            cls, pixdim = nib.Nifti1Image, np.frombuffer(head, f"{order}f4", 3, 80).astype(float)
         elif 540 in sizes and head[4:8] == b"n+2\0":
-            cls = nib.Nifti2Image
+            cls, pixdim = nib.Nifti2Image, np.frombuffer(head, f"{order}f8", 3, 112).astype(float)
         else:
-            raise VolumeError(path, f"not a single-file NIfTI-1/-2 image (starts with {_shown(head)})")
+            raise VolumeError(path, f"not a single-file NIfTI-1/-2 image (starts with {_shown(head[:348])})")
         holder = nib.FileHolder(fileobj=fileobj)
-        return cls.from_file_map({"header": holder, "image": holder}, mmap=False)
+        return cls.from_file_map({"header": holder, "image": holder}, mmap=False), pixdim
     except (VolumeError, MemoryError):
         raise
     except Exception as exc:  # nibabel header errors, gzip/zlib/OS errors alike
@@ -987,11 +998,13 @@ def read_nifti(path: str | Path) -> Volume:
     except OSError as exc:
         raise VolumeError(path, f"cannot read: {exc.strerror or exc}") from None
     with fileobj:
-        img = _nifti_image(path, fileobj, nib)
+        img, stored_pixdim = _nifti_image(path, fileobj, nib)
         header = img.header
         shape = tuple(int(s) for s in img.shape)
         if len(shape) < 3:
             raise VolumeError(path, f"NIfTI image is {len(shape)}-D (shape {shape}); a 3-D volume is needed")
+        if min(shape[:3]) < 1:
+            raise VolumeError(path, f"NIfTI dim[1:4] {list(shape[:3])} must all be at least 1")
         if any(s != 1 for s in shape[3:]):
             raise VolumeError(
                 path,
@@ -1016,8 +1029,10 @@ def read_nifti(path: str | Path) -> Volume:
     elif qcode and qcode > 0:
         affine, source = np.asarray(qform, float), "qform"
     else:
-        pixdim = np.abs(np.asarray(header["pixdim"][1:4], float))
-        pixdim = np.where(np.isfinite(pixdim) & (pixdim > 0), pixdim, 1.0)
+        pixdim = np.abs(stored_pixdim)
+        if not np.all(np.isfinite(pixdim) & (pixdim > 0)):  # was taken as 1 mm, silently
+            raise VolumeError(path, f"pixdim[1:4] {pixdim.tolist()} must be positive voxel sizes (the file has no "
+                                    "sform or qform to take them from)")  # fmt: skip
         affine, source = np.diag([*pixdim, 1.0]), "pixdim"
         warnings.append(
             "NIfTI has neither sform nor qform (both codes 0): orientation unknown, voxel sizes from "

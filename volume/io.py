@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import stat
 from pathlib import Path
 
+import numpy as np
+
 from .errors import VolumeError
-from .model import Volume
+from .model import MAX_PIXEL_MM, MIN_PIXEL_MM, Volume
 from .progress import Progress
 
 _SUFFIXES = {
@@ -71,15 +74,29 @@ def load_volume(path: str | Path, *, series_uid: str | None = None, progress: Pr
         One line naming the file and the problem, for anything that is not a readable CT.
     """
     path = Path(path)
+    if path.exists() and not path.is_dir() and not stat.S_ISREG(path.stat().st_mode):
+        raise VolumeError(path, "not a regular file (a named pipe, socket or device would block the read)")
     fmt = detect_format(path)
-    if fmt == "dicom":
-        from .dicom import read_dicom_series
+    try:
+        if fmt == "dicom":
+            from .dicom import read_dicom_series
 
-        folder = path if path.is_dir() else path.parent
-        return read_dicom_series(folder, series_uid=series_uid, progress=progress)
-    if series_uid is not None:
-        raise VolumeError(path, "`series_uid` applies to DICOM folders only")
-    from . import formats
+            folder = path if path.is_dir() else path.parent
+            volume = read_dicom_series(folder, series_uid=series_uid, progress=progress)
+        else:
+            if series_uid is not None:
+                raise VolumeError(path, "`series_uid` applies to DICOM folders only")
+            from . import formats
 
-    reader = {"metaimage": formats.read_metaimage, "nrrd": formats.read_nrrd, "nifti": formats.read_nifti}[fmt]
-    return reader(path)
+            read = {"metaimage": formats.read_metaimage, "nrrd": formats.read_nrrd, "nifti": formats.read_nifti}[fmt]
+            volume = read(path)
+    except VolumeError:
+        raise
+    except ValueError as exc:  # the Volume model's own checks (spacing, direction, shape) on a damaged header
+        raise VolumeError(path, str(exc).splitlines()[0]) from None
+    spacing = volume.spacing
+    if np.any((spacing < MIN_PIXEL_MM) | (spacing > MAX_PIXEL_MM)):
+        raise VolumeError(path, f"voxel size {np.round(spacing, 6).tolist()} mm (i, j, k) is outside "
+                                f"{MIN_PIXEL_MM:g}-{MAX_PIXEL_MM:g} mm: no CT has such voxels, the header is "
+                                "damaged")  # fmt: skip
+    return volume

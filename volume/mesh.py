@@ -142,7 +142,8 @@ def ply_bytes(
     lines.append(f"element vertex {len(vert)}")
     lines += [f"property {ply_type[dt]} {name}" for name, dt in fields]
     lines += [f"element face {len(face)}", "property list uchar int vertex_indices", "end_header"]
-    header = ("\n".join(lines) + "\n").encode("ascii")
+    # PLY headers are ASCII: other characters in a comment (a file name such as Schädel_頭.mha) are escaped.
+    header = ("\n".join(lines) + "\n").encode("ascii", "backslashreplace")
     return [header, vert.tobytes(), face.tobytes()]
 
 

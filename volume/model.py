@@ -8,6 +8,11 @@ from typing import Any
 
 import numpy as np
 
+#: The voxel sizes accepted from a file (mm): clinical and micro-CT voxels lie between 0.005 mm and a few mm;
+#: anything outside is a damaged header (0, negative, 1e-30 and 1e30 have all been seen to end deep in the
+#: extraction, or to be read as 1 mm).
+MIN_PIXEL_MM, MAX_PIXEL_MM = 0.001, 100.0
+
 
 @dataclass(frozen=True, eq=False)
 class Volume:
@@ -116,3 +121,33 @@ class Volume:
             "frame": "LPS",
             "units": "mm",
         }
+
+
+def available_memory_bytes() -> int | None:
+    """The memory a new allocation can have without swapping (Linux MemAvailable), or None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(path, shape: tuple[int, ...], itemsize: int, what: str = "the volume") -> None:
+    """Refuse, in one line naming `path`, an array that cannot fit in memory (before allocating it: a damaged
+    header asking for hundreds of GiB must not start swapping or be killed)."""
+    from .errors import VolumeError
+
+    need = int(np.prod(np.asarray(shape, dtype=np.float64)) * itemsize)
+    have = available_memory_bytes()
+    if have is not None and need > have:
+        dims = " x ".join(str(int(n)) for n in shape)
+        raise VolumeError(path, f"{what} would need {need / 2**30:.1f} GiB ({dims} samples) but only "
+                                f"{have / 2**30:.1f} GiB of memory are available: a damaged header?")  # fmt: skip

@@ -5,20 +5,28 @@ core's parameter names in messages are shown as the flags that set them."""
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from facerecon import __version__
 from facerecon.session import DEMO_EXCLUDE, FaceReconError
+from facerecon.volume.files import readable
 
 #: The core names parameters as the Python API spells them (in backquotes); the command line shows its flags.
 FLAGS = {"`series_uid`": "--series", "`skin_hu`": "--skin-hu", "`bone_hu`": "--bone-hu", "`landmarks`": "--landmarks",
-         "`table_csv`": "--table-csv", "`exclude`": "--exclude", "`direction_overrides`": "--direction"}
+         "`table_csv`": "--table-csv", "`exclude`": "--exclude", "`direction_overrides`": "--direction",
+         "`normal_radius_mm`": "--normal-radius"}
 
 
 class CliError(FaceReconError):
     """A user-facing error of the command line itself: printed as one line, exit code 2."""
+
+
+def say(text: str, *, file=None) -> None:
+    """Print one line; file names the locale cannot decode are shown as UTF-8 (:func:`readable`)."""
+    print(readable(text), file=file or sys.stdout)
 
 
 def flags(text: str) -> str:
@@ -48,8 +56,8 @@ def _direction(text: str) -> tuple[str, tuple[float, float, float]]:
         xyz = tuple(float(c) for c in vec.split(","))
     except ValueError:
         xyz = ()
-    if not name or len(xyz) != 3 or not any(xyz):
-        raise argparse.ArgumentTypeError(f"expected ID=X,Y,Z with a non-zero LPS vector, got {text!r}")
+    if not name or len(xyz) != 3 or not any(xyz) or not all(math.isfinite(c) for c in xyz):
+        raise argparse.ArgumentTypeError(f"expected ID=X,Y,Z with a finite non-zero LPS vector, got {text!r}")
     return name, xyz  # type: ignore[return-value]
 
 
@@ -166,14 +174,14 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 def print_extract(record: dict, out: Path, *, preview: bool) -> None:
     th = record["thresholds"]
     unit = "HU" if record["volume"]["values"] == "HU" else "(scanner units)"
-    print(f"skin  {record['skin']['triangles']:>8,} triangles at {th['skin_hu']:.0f} {unit} "
+    say(f"skin  {record['skin']['triangles']:>8,} triangles at {th['skin_hu']:.0f} {unit} "
           f"({flags(th['skin_method'])})")  # fmt: skip
-    print(f"skull {record['skull']['triangles']:>8,} triangles at {th['bone_hu']:.0f} {unit} "
+    say(f"skull {record['skull']['triangles']:>8,} triangles at {th['bone_hu']:.0f} {unit} "
           f"({flags(th['bone_method'])})")  # fmt: skip
     for warning in record["volume"]["meta"].get("warnings", []):
-        print(f"warning: {flags(warning)}")
-    print(f"wrote {out}/skin.ply, skull.ply, extract.json" + (", preview.png" if preview else ""))
-    print(f"total {record['timings_s']['total']:.1f} s")
+        say(f"warning: {flags(warning)}")
+    say(f"wrote {out}/skin.ply, skull.ply, extract.json" + (", preview.png" if preview else ""))
+    say(f"total {record['timings_s']['total']:.1f} s")
 
 
 def _cmd_landmarks(args: argparse.Namespace) -> int:
@@ -187,13 +195,13 @@ def _cmd_landmarks(args: argparse.Namespace) -> int:
     lms = record["landmarks"]
     defined = [n for n, v in lms.items() if v["status"] == "defined"]
     o = record["orientation"]
-    print(f"{len(defined)} of {len(lms)} landmarks placed; undefined (not in the scan): "
+    say(f"{len(defined)} of {len(lms)} landmarks placed; undefined (not in the scan): "
           f"{', '.join(record['undefined']) or 'none'}")  # fmt: skip
-    print(f"low confidence (< {LOW_CONFIDENCE:g}, check these): {', '.join(record['low_confidence']) or 'none'}")
-    print(f"head vs scanner axes: pitch {o['pitch_deg']:+.1f}, roll {o['roll_deg']:+.1f}, yaw {o['yaw_deg']:+.1f} deg "
+    say(f"low confidence (< {LOW_CONFIDENCE:g}, check these): {', '.join(record['low_confidence']) or 'none'}")
+    say(f"head vs scanner axes: pitch {o['pitch_deg']:+.1f}, roll {o['roll_deg']:+.1f}, yaw {o['yaw_deg']:+.1f} deg "
           f"({o['anterior_from']})")  # fmt: skip
-    print(f"wrote {args.out}/" + ", ".join(record["outputs"]))
-    print(f"total {record['timings_s']['total']:.1f} s (detection {record['timings_s']['detect']:.1f} s)")
+    say(f"wrote {args.out}/" + ", ".join(record["outputs"]))
+    say(f"total {record['timings_s']['total']:.1f} s (detection {record['timings_s']['detect']:.1f} s)")
     return 0
 
 
@@ -226,23 +234,23 @@ def print_reconstruction(record: dict, out: Path, *, preview: bool) -> None:
     auto = record["landmarks_file"]
     p = record["parameters"]
     if auto.get("automatic"):
-        print(f"automatic landmarks: {len(auto['undefined'])} undefined ({', '.join(auto['undefined']) or 'none'}), "
+        say(f"automatic landmarks: {len(auto['undefined'])} undefined ({', '.join(auto['undefined']) or 'none'}), "
               f"{len(auto['low_confidence'])} below confidence {LOW_CONFIDENCE:g} "
               f"({', '.join(auto['low_confidence']) or 'none'})")
-    print(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
+    say(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
           f"table {record['table']['name']} {p['sex']} {p['build']}")  # fmt: skip
     for st in record["skin_skull"]:
-        print(f"  after {st['stage']:<16} skin inside bone {st['area_inside_bone_mm2']:>8.0f} mm2, "
+        say(f"  after {st['stage']:<16} skin inside bone {st['area_inside_bone_mm2']:>8.0f} mm2, "
               f"max depth {st['max_depth_inside_bone_mm']:.1f} mm")  # fmt: skip
     for note in record["notes"]:
-        print(f"note: {flags(note)}")
+        say(f"note: {flags(note)}")
     v = record["versus_true_skin"]
-    print(f"versus the true skin of this CT (face, {v['vertices']} vertices): mean |d| {v['mean_abs_mm']} mm, "
+    say(f"versus the true skin of this CT (face, {v['vertices']} vertices): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm "
           f"(one-directional, vertex-weighted; see reconstruction.json)")  # fmt: skip
-    print(f"wrote {out}/reconstruction.ply, .obj, skull_landmarks.mrk.json, skin_targets.mrk.json, "
+    say(f"wrote {out}/reconstruction.ply, .obj, skull_landmarks.mrk.json, skin_targets.mrk.json, "
           f"reconstruction.json" + (", preview.png" if preview else ""))  # fmt: skip
-    print(f"total {record['timings_s']['total']:.1f} s")
+    say(f"total {record['timings_s']['total']:.1f} s")
 
 
 def _cmd_evaluate(args: argparse.Namespace, case=None, record=None) -> int:
@@ -257,20 +265,20 @@ def _cmd_evaluate(args: argparse.Namespace, case=None, record=None) -> int:
 
 def print_evaluation(m: dict, report, folder: Path) -> None:
     if report.pdf_problem:
-        print(f"facerecon: {report.pdf_problem}", file=sys.stderr)
-    print(f"face, reconstruction -> true skin ({m['sign']}):")
-    print(f"  {m['within_2_5mm_pct']:.1f} % within 2.5 mm, {m['within_5mm_pct']:.1f} % within 5 mm, "
+        say(f"facerecon: {report.pdf_problem}", file=sys.stderr)
+    say(f"face, reconstruction -> true skin ({m['sign']}):")
+    say(f"  {m['within_2_5mm_pct']:.1f} % within 2.5 mm, {m['within_5mm_pct']:.1f} % within 5 mm, "
           f"mean |d| {m['mean_abs_mm']:.2f} mm, mean signed {m['mean_signed_mm']:+.2f} mm, "
           f"RMS {m['rms_mm']:.2f} mm, Hausdorff {m['hausdorff_mm']:.1f} mm")  # fmt: skip
     t = m["truth_to_reconstruction"]
-    print(f"  true skin -> reconstruction: {t['within_2_5mm_pct']:.1f} % within 2.5 mm, "
+    say(f"  true skin -> reconstruction: {t['within_2_5mm_pct']:.1f} % within 2.5 mm, "
           f"mean |d| {t['mean_abs_mm']:.2f} mm")  # fmt: skip
     for name, r in m["regions"].items():
         if r.get("n"):
-            print(f"  {name:<9} {r['within_2_5mm_pct']:5.1f} % within 2.5 mm, "
+            say(f"  {name:<9} {r['within_2_5mm_pct']:5.1f} % within 2.5 mm, "
                   f"mean signed {r['mean_signed_mm']:+6.2f} mm")  # fmt: skip
     pdf = ", report.pdf" if report.pdf is not None else ""
-    print(f"wrote {folder}/metrics.json, error_map.ply, distances.csv, report.html{pdf}")
+    say(f"wrote {folder}/metrics.json, error_map.ply, distances.csv, report.html{pdf}")
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
@@ -278,14 +286,14 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
     summary = _run("validate", run_validate, args.inputs, args.out, landmarks_dir=args.landmarks_dir, sex=args.sex,
                    build=args.build, workers=args.workers, scheduler=args.scheduler)  # fmt: skip
-    print(f"{summary['ok']} of {summary['cases']} cases ok ({summary['parallel']}, {summary['seconds']:.0f} s)")
+    say(f"{summary['ok']} of {summary['cases']} cases ok ({summary['parallel']}, {summary['seconds']:.0f} s)")
     if "within_2_5mm_pct" in summary:
         w = summary["within_2_5mm_pct"]
-        print(f"within 2.5 mm: mean {w['mean']:.1f} %, median {w['median']:.1f} % (min {w['min']:.1f}, "
+        say(f"within 2.5 mm: mean {w['mean']:.1f} %, median {w['median']:.1f} % (min {w['min']:.1f}, "
               f"max {w['max']:.1f})")  # fmt: skip
     for f in summary["failed"]:
-        print(f"failed: {f['case']}: {flags(f['error'])}")
-    print(f"wrote {args.out}/cases.csv, summary.json")
+        say(f"failed: {f['case']}: {flags(f['error'])}")
+    say(f"wrote {args.out}/cases.csv, summary.json")
     return 0 if summary["ok"] else 1
 
 
@@ -297,19 +305,19 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from facerecon.session import Case, TableChoice
 
     sample = resource_path("samples", "vhf", "vhf_head_1mm.mha")
-    print(f"sample: {sample} (Visible Human Female head CT, public domain; see CREDIT.md beside it)")
+    say(f"sample: {sample} (Visible Human Female head CT, public domain; see CREDIT.md beside it)")
     case = Case.open(sample, table=TableChoice(sex="F", exclude=DEMO_EXCLUDE))
-    print("step 1/3: extract skin and skull")
+    say("step 1/3: extract skin and skull")
     record = _run("extract", jobs.extract, case, args.out / "extract")
     print_extract(record, args.out / "extract", preview=True)
-    print("step 2/3: place the skull landmarks automatically and reconstruct the face, Rhine & Moore F normal")
-    print(f"  leaving out {','.join(DEMO_EXCLUDE)}: this cadaver has no upper teeth and no molars, so the tissue "
+    say("step 2/3: place the skull landmarks automatically and reconstruct the face, Rhine & Moore F normal")
+    say(f"  leaving out {','.join(DEMO_EXCLUDE)}: this cadaver has no upper teeth and no molars, so the tissue "
           "depths at these tooth-borne landmarks mean little here (docs/samples/README.md); the paper left out spm2 "
           "and sbm2 too")  # fmt: skip
     out = args.out / "reconstruct"
     record = _run("reconstruct", jobs.reconstruct, case, out)
     print_reconstruction(record, out, preview=True)
-    print("step 3/3: compare with the true skin of the same CT")
+    say("step 3/3: compare with the true skin of the same CT")
     metrics, report = _run("evaluate", jobs.evaluate, case, out, record=record)
     print_evaluation(metrics, report, out)
     return 0
@@ -331,6 +339,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    for stream in (sys.stdout, sys.stderr):  # a file name the terminal cannot show is escaped, never a crash
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"extract": _cmd_extract, "landmarks": _cmd_landmarks, "reconstruct": _cmd_reconstruct,
@@ -339,12 +350,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return handlers[args.command](args)
     except FaceReconError as exc:
-        print(f"facerecon: error: {flags(str(exc))}", file=sys.stderr)
+        say(f"facerecon: error: {readable(flags(str(exc)))}", file=sys.stderr)
         return 2
     except OSError as exc:
-        where = exc.filename or ""
-        print(f"facerecon: error: {where}{': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)
+        where = readable(exc.filename or "")
+        say(f"facerecon: error: {where}{': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("facerecon: interrupted", file=sys.stderr)
+        say("facerecon: interrupted", file=sys.stderr)
         return 130

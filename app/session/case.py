@@ -24,9 +24,16 @@ from facerecon.fitting.autolandmarks import LOW_CONFIDENCE, Detection, FieldOfVi
 from facerecon.fitting.evaluate import Evaluation
 from facerecon.fitting.hints import GUIDE_POINTS, GuideError, Guides, HintOptions
 from facerecon.fitting.landmarks import LandmarkError, LandmarkSet, load_catalogue, skull_landmark_ids
-from facerecon.fitting.reconstruct import Reconstruction, ReconstructOptions, SkullContext, check_exclusions
+from facerecon.fitting.reconstruct import (
+    Reconstruction,
+    ReconstructOptions,
+    SkullContext,
+    check_exclusions,
+    check_options,
+)
 from facerecon.fitting.tables import DepthTable, load_table
 from facerecon.fitting.template import Template, load_template
+from facerecon.volume.files import readable
 from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 from facerecon.volume.surfaces import DEFAULT_MIN_PIECE_FRACTION, DEFAULT_TARGET_TRIANGLES, Surfaces
@@ -117,6 +124,9 @@ class FitChoice:
     def __post_init__(self) -> None:
         pairs = dict(self.direction_overrides).items()
         object.__setattr__(self, "direction_overrides", tuple((str(k), tuple(float(c) for c in v)) for k, v in pairs))
+        # Refused when chosen, before any CT is read.
+        check_options(ReconstructOptions(normal_radius_mm=self.normal_radius_mm,
+                                         direction_overrides=dict(self.direction_overrides)))
 
 
 @dataclass
@@ -348,7 +358,8 @@ class Case:
 
     @property
     def title(self) -> str:
-        return self.input.name if self.input is not None else "(no input)"
+        """The input's file name, as text that can be shown and stored (see :func:`readable`)."""
+        return readable(self.input.name) if self.input is not None else "(no input)"
 
 
 @functools.lru_cache(maxsize=8)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from facerecon import __version__
-from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.files import atomic_write_bytes, readable
 
 _PACKAGES = ("numpy", "scipy", "scikit-image", "pydicom", "vtk", "pyvista", "fast-simplification", "nibabel", "embreex",
              "numba")
@@ -63,8 +63,21 @@ def environment() -> dict[str, Any]:
 
 
 def json_bytes(record: Any, *, indent: int = 2) -> bytes:
-    """A JSON record as UTF-8 (numpy values and paths as plain JSON; floats to their last digit)."""
-    return (json.dumps(record, indent=indent, sort_keys=False, default=_jsonable) + "\n").encode("utf-8")
+    """A JSON record as UTF-8 (numpy values and paths as plain JSON; floats to their last digit; file names the
+    locale could not decode as readable text, see :func:`facerecon.volume.files.readable`)."""
+    return (json.dumps(_text(record), indent=indent, sort_keys=False, default=_jsonable) + "\n").encode("utf-8")
+
+
+def _text(obj: Any) -> Any:
+    if isinstance(obj, str):
+        return readable(obj)
+    if isinstance(obj, Path):
+        return readable(obj)
+    if isinstance(obj, dict):
+        return {_text(k) if isinstance(k, str) else k: _text(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_text(v) for v in obj]
+    return obj
 
 
 def write_json(path: str | Path, record: dict[str, Any]) -> None:

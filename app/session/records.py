@@ -171,12 +171,12 @@ def landmarks_record(case: Case, source: dict[str, Any], outputs: dict[str, str]
 # --- reconstruct -----------------------------------------------------------------------------------------------
 def write_obj(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, path: Path, comments: list[str]) -> None:
     """Wavefront OBJ with texture coordinates (positions in LPS mm, stated in the header)."""
-    lines = ["# facerecon reconstruction, frame LPS, units mm"] + [f"# {c}" for c in comments]
+    lines = ["# facerecon reconstruction, frame LPS, units mm"] + [f"# {c}".replace("\n", " ") for c in comments]
     lines += [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in mesh.vertices]
     lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
     f, t = mesh.faces + 1, face_uv + 1
     lines += [f"f {a}/{d} {b}/{e} {c}/{g}" for (a, b, c), (d, e, g) in zip(f, t, strict=True)]
-    atomic_write_bytes(path, [("\n".join(lines) + "\n").encode("ascii")])
+    atomic_write_bytes(path, [("\n".join(lines) + "\n").encode("utf-8")])  # OBJ readers take UTF-8 comments
 
 
 def reconstruction_provenance(case: Case) -> dict[str, Any]:

@@ -212,3 +212,27 @@ def test_preview_records_its_provenance(tmp_path, phantom_mha):
     data = (out / "preview.png").read_bytes()
     sha = hashlib.sha256(phantom_mha.read_bytes()).hexdigest()
     assert b"tEXtSoftware\x00facerecon extract" in data and sha.encode() in data
+
+
+def test_names_with_accents_cjk_and_spaces_work_in_an_ascii_locale(tmp_path, phantom_mha):
+    """As in CI (LANG=C, no UTF-8 mode): a path the locale cannot decode is kept as bytes by Python and must not
+    break any output (PLY headers, PNG text, JSON, the terminal); messages show the name readably."""
+    import os
+    import shutil
+
+    src = tmp_path / "Schädel 頭.mha"
+    shutil.copy(phantom_mha, src)
+    out = tmp_path / "out é"
+    env = {**os.environ, "LC_ALL": "C", "LANG": "C", "PYTHONUTF8": "0", "PYTHONIOENCODING": "ascii"}
+    exe = Path(sys.executable).with_name("facerecon")
+    proc = subprocess.run([str(exe), "extract", str(src), "--out", str(out), "--triangles", "5000"], env=env,
+                          capture_output=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr.decode("utf-8", "replace")
+    assert {p.name for p in out.iterdir()} >= {"skin.ply", "skull.ply", "extract.json", "preview.png"}
+    record = json.loads((out / "extract.json").read_text())
+    assert record["input"]["path"].endswith("Schädel 頭.mha")
+    missing = tmp_path / "nicht da ü.mha"
+    proc = subprocess.run([str(exe), "extract", str(missing), "--out", str(out)], env=env, capture_output=True,
+                          timeout=60)  # fmt: skip
+    line = proc.stderr.decode("ascii").strip()
+    assert proc.returncode == 2 and len(line.splitlines()) == 1 and "nicht da" in line, line

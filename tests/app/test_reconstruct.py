@@ -225,3 +225,27 @@ def test_evaluate_without_a_mandible_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("facerecon: error: the face region needs menton (me)"), err
     assert not (out / "metrics.json").exists() and not (out / "report.html").exists()
+
+
+@pytest.mark.parametrize(("args", "expected"), [
+    (["--normal-radius", "-5"], "--normal-radius must be a number of mm in (0, 50], got -5.0"),
+    (["--normal-radius", "nan"], "--normal-radius must be a number of mm in (0, 50], got nan"),
+])  # fmt: skip
+def test_options_that_mean_nothing_are_one_line_before_the_ct_is_read(tmp_path, capsys, args, expected):
+    out = tmp_path / "o"
+    rc = main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0] == f"facerecon: error: {expected}", err
+    assert not out.exists()
+
+
+def test_a_nan_direction_is_refused_by_the_parser(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["reconstruct", "x.mha", "--out", "o", "--direction", "g=nan,0,1"])
+    assert exc.value.code == 2 and "finite non-zero LPS vector" in capsys.readouterr().err
+
+
+def test_a_landmark_file_with_a_byte_order_mark_is_read(tmp_path):
+    data = (SAMPLE / "skull_landmarks.mrk.json").read_bytes()
+    (tmp_path / "bom.mrk.json").write_bytes(b"\xef\xbb\xbf" + data)
+    assert read_markups(tmp_path / "bom.mrk.json").names == read_markups(SAMPLE / "skull_landmarks.mrk.json").names

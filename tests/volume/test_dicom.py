@@ -721,3 +721,93 @@ def test_real_vhf_series_matches_the_cropped_metaimage() -> None:
     (i0, j0, k0), (i1, j1, k1) = np.rint(ijk).astype(int)
     assert (i0, j0, k0, i1, j1, k1) == (128, 120, 0, 383, 391, 233)
     np.testing.assert_array_equal(vol.hu[k0 : k1 + 1, j0 : j1 + 1, i0 : i1 + 1], mha)
+
+
+# --- headers that disagree with their data (issue: silently wrong volumes, tracebacks) ------------------------
+def _edited_series(tmp_path: Path, change, *, every: bool = True) -> Path:
+    files = write_dicom_series(ramp_volume(), tmp_path / "s")
+    for f in files if every else files[:1]:
+        edit(f, change)
+    return tmp_path / "s"
+
+
+@pytest.mark.parametrize("slope", ["0", "0.0"])
+def test_a_zero_rescale_slope_is_refused_not_read_as_one(tmp_path: Path, slope: str) -> None:
+    folder = _edited_series(tmp_path, lambda ds: setattr(ds, "RescaleSlope", slope), every=False)
+    with pytest.raises(VolumeError, match=r"invalid RescaleSlope 0\.0"):
+        read_dicom_series(folder)
+
+
+@pytest.mark.parametrize("spacing", [[0, 0], [-1.0, 1.0], [1e-30, 1e-30], [1e30, 1.0]])
+def test_pixel_spacing_outside_any_ct_is_one_line(tmp_path: Path, spacing) -> None:
+    folder = _edited_series(tmp_path, lambda ds: setattr(ds, "PixelSpacing", spacing))
+    with pytest.raises(VolumeError, match=r"PixelSpacing .* mm is outside 0\.001-100 mm"):
+        read_dicom_series(folder)
+
+
+def test_columns_that_disagree_with_the_pixel_data_are_refused_not_read_sheared(tmp_path: Path) -> None:
+    folder = _edited_series(tmp_path, lambda ds: setattr(ds, "Columns", ds.Columns - 2))
+    with pytest.raises(VolumeError, match=r"Rows 10 x Columns 10 .* need 200 bytes of pixel data, the file has 240"):
+        read_dicom_series(folder)
+
+
+def test_a_series_too_large_for_memory_is_refused_before_allocating(tmp_path: Path) -> None:
+    def huge(ds):
+        ds.Rows = ds.Columns = 65535
+
+    folder = _edited_series(tmp_path, huge)
+    with pytest.raises(VolumeError, match=r"the series would need \d+\.\d GiB \(8 x 65535 x 65535 samples\)"):
+        read_dicom_series(folder)
+
+
+@pytest.fixture
+def hang_guard():
+    """A read that blocks fails the test run after 30 s instead of hanging CI."""
+    import faulthandler
+
+    faulthandler.dump_traceback_later(30, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+
+
+def test_a_named_pipe_in_a_series_folder_is_skipped_and_counted_not_opened(tmp_path: Path, hang_guard) -> None:
+    import os
+
+    write_dicom_series(ramp_volume(), tmp_path / "s")
+    os.mkfifo(tmp_path / "s" / "a_pipe")
+    vol = read_dicom_series(tmp_path / "s")
+    assert vol.shape_ijk == (12, 10, 8)
+    assert any("1 entries that are not regular files" in w and "a_pipe" in w for w in vol.meta["warnings"])
+
+
+def test_an_unreadable_subfolder_is_reported(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A subfolder the user may not read (as root every folder is readable, so the walk's error is simulated)."""
+    import os
+
+    from facerecon.volume import dicom
+
+    write_dicom_series(ramp_volume(), tmp_path / "s")
+    real_walk = os.walk
+
+    def walk(top, onerror=None, **kw):
+        onerror(PermissionError(13, "Permission denied", str(Path(top) / "locked")))
+        yield from real_walk(top, onerror=onerror, **kw)
+
+    monkeypatch.setattr(dicom.os, "walk", walk)
+    vol = read_dicom_series(tmp_path / "s")
+    assert any("1 entries that cannot be read: locked (Permission denied)" in w for w in vol.meta["warnings"])
+
+
+def test_a_pipe_as_the_input_or_as_a_data_file_is_one_line(tmp_path: Path, hang_guard) -> None:
+    import os
+
+    from facerecon.volume.io import load_volume
+
+    os.mkfifo(tmp_path / "p.mha")
+    with pytest.raises(VolumeError, match=r"p\.mha: not a regular file"):
+        load_volume(tmp_path / "p.mha")
+    os.mkfifo(tmp_path / "data.raw")
+    (tmp_path / "h.mhd").write_text("ObjectType = Image\nNDims = 3\nDimSize = 2 2 2\nElementType = MET_SHORT\n"
+                                    "ElementSpacing = 1 1 1\nElementDataFile = data.raw\n")  # fmt: skip
+    with pytest.raises(VolumeError, match=r"h\.mhd: data file data\.raw is not a regular file"):
+        load_volume(tmp_path / "h.mhd")

@@ -930,3 +930,43 @@ def test_bad_input_raises_one_line_volume_error(
     assert message.startswith(f"{path}: ")  # names the file ...
     assert "\n" not in message  # ... in one line
     assert info.value.__cause__ is None  # no raw struct/zlib/KeyError chained underneath
+
+
+# --- headers that disagree with their data (silently wrong volumes before) ------------------------------------
+def test_metaimage_with_more_data_than_its_dimsize_is_refused_not_read_sheared(tmp_path: Path) -> None:
+    vol = Volume(np.arange(4 * 5 * 6, dtype=np.int16).reshape(4, 5, 6), (1.0, 1.0, 1.0), (0, 0, 0), np.eye(3))
+    short = Volume(vol.hu[:, :, :5], vol.spacing, vol.origin, vol.direction)  # DimSize says 5 columns, data has 6
+    (tmp_path / "h.mha").write_bytes(_mha_header(short).encode() + _le_bytes(vol))
+    with pytest.raises(VolumeError, match=r"h\.mha: .* holds 40 bytes more than the header's sizes give \(200\)"):
+        formats.read_metaimage(tmp_path / "h.mha")
+
+
+@pytest.mark.parametrize("spacing", ["0 1 1", "1e-30 1e-30 1", "1 1 1e30"])
+def test_metaimage_voxel_sizes_no_ct_has_are_one_line(tmp_path: Path, spacing: str) -> None:
+    vol = Volume(np.zeros((3, 4, 5), np.int16), (1.0, 1.0, 1.0), (0, 0, 0), np.eye(3))
+    header = _mha_header(vol).replace("ElementSpacing = 1.0 1.0 1.0", f"ElementSpacing = {spacing}")
+    (tmp_path / "h.mha").write_bytes(header.encode() + _le_bytes(vol))
+    with pytest.raises(VolumeError, match=r"h\.mha: (`spacing` must be 3 positive|voxel size .* is outside)"):
+        load_volume(tmp_path / "h.mha")
+
+
+@pytest.mark.parametrize("pixdim", [[0.0, 1.0, 1.0], [np.nan, 1.0, 1.0]])
+def test_nifti_without_affine_and_bad_pixdim_is_refused_not_one_mm(tmp_path: Path, pixdim) -> None:
+    img = nib.Nifti1Image(np.zeros((3, 4, 5), np.int16), np.eye(4))
+    img.set_sform(np.eye(4), code=0)
+    img.set_qform(np.eye(4), code=0)
+    nib.save(img, tmp_path / "p.nii")  # nibabel writes pixdim from the affine: the damage is done to the bytes
+    raw = bytearray((tmp_path / "p.nii").read_bytes())
+    raw[80:92] = np.asarray(pixdim, "<f4").tobytes()  # pixdim[1:4], float32 at byte 80
+    (tmp_path / "p.nii").write_bytes(bytes(raw))
+    with pytest.raises(VolumeError, match=r"p\.nii: pixdim\[1:4\] .* must be positive voxel sizes"):
+        formats.read_nifti(tmp_path / "p.nii")
+
+
+def test_nifti_with_an_empty_dimension_is_one_line(tmp_path: Path) -> None:
+    nib.save(nib.Nifti1Image(np.zeros((3, 4, 5), np.int16), np.eye(4)), tmp_path / "z.nii")
+    raw = bytearray((tmp_path / "z.nii").read_bytes())
+    raw[44:46] = (0).to_bytes(2, "little")  # dim[2] = 0 (dim is the int16[8] at byte 40)
+    (tmp_path / "z.nii").write_bytes(bytes(raw))
+    with pytest.raises(VolumeError, match=r"z\.nii: .*dim"):
+        formats.read_nifti(tmp_path / "z.nii")
