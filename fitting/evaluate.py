@@ -161,6 +161,10 @@ def evaluate(recon: Mesh, truth: Mesh, skull_landmarks: LandmarkSet) -> Evaluati
     t_region[cavity_mask(truth) & (t_region >= 0)] = -1
     r_region[cavity_mask(recon) & (r_region >= 0)] = -1
     r_mask, t_mask = r_region >= 0, t_region >= 0
+    if not t_mask.any() or not r_mask.any():
+        which = "true skin" if not t_mask.any() else "reconstruction"
+        raise EvaluationError(f"the {which} has no point in the face region the skull landmarks bound: is the true "
+                              "skin from the same person's CT, in the same frame?")  # fmt: skip
     recon_signed = np.full(len(recon.vertices), np.nan)
     truth_signed = np.full(len(truth.vertices), np.nan)
     recon_signed[r_mask] = ClosestPoint(truth).signed(recon.vertices[r_mask])[0]

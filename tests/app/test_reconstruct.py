@@ -249,3 +249,21 @@ def test_a_landmark_file_with_a_byte_order_mark_is_read(tmp_path):
     data = (SAMPLE / "skull_landmarks.mrk.json").read_bytes()
     (tmp_path / "bom.mrk.json").write_bytes(b"\xef\xbb\xbf" + data)
     assert read_markups(tmp_path / "bom.mrk.json").names == read_markups(SAMPLE / "skull_landmarks.mrk.json").names
+
+
+def test_evaluate_against_another_persons_ct_is_one_line_and_writes_nothing(cli_run, tmp_path, capsys):
+    """A truth CT whose skin does not meet the face the landmarks bound (here a phantom) was a KeyError after the
+    report was written."""
+    import shutil
+
+    from facerecon.volume.formats import write_metaimage
+    from tests.phantoms import head_phantom
+
+    folder = tmp_path / "recon"
+    shutil.copytree(cli_run[0], folder)
+    write_metaimage(head_phantom(scale=0.5, spacing=(1.9, 1.6, 2.4)).volume, tmp_path / "other.mha")
+    capsys.readouterr()
+    assert main(["evaluate", str(folder), "--truth", str(tmp_path / "other.mha")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the true skin has no point in the face region" in err[0], err
+    assert not (folder / "metrics.json").exists() and not (folder / "report.html").exists()
