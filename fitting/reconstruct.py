@@ -180,6 +180,29 @@ def check_exclusions(exclude: tuple[str, ...]) -> None:
         raise ReconstructionError(f"`exclude` names unknown landmarks: {', '.join(unknown)}")
 
 
+#: How far a skull landmark may lie from the extracted bone surface. The catalogue's landmarks lie on the bone:
+#: the automatic ones are snapped to it, a click on a 1 mm CT's surface lands within about 2 mm, and thin bone
+#: (orbits, nasal bones) can be under-segmented by a few mm more. Coordinates of another frame (RAS numbers in a
+#: file labelled LPS), of another CT or in other units lie tens to thousands of mm away.
+MAX_OFF_BONE_MM = 10.0
+#: The smallest extent (bounding-box diagonal) of a set of skull landmarks: a skull is some 200 mm across.
+MIN_SPREAD_MM = 40.0
+
+
+def check_on_skull(ctx: SkullContext, names: list[str], points_lps: np.ndarray) -> None:
+    """Raise, naming them, if skull landmarks lie far off the bone or all in one small place."""
+    d = ctx.closest.query(points_lps)[0]
+    far = [(names[k], float(d[k])) for k in np.argsort(-d) if d[k] > MAX_OFF_BONE_MM]
+    if far:
+        shown = ", ".join(f"{n} {x:.0f} mm" for n, x in far[:6]) + (" ..." if len(far) > 6 else "")
+        raise ReconstructionError(f"{len(far)} of {len(names)} skull landmarks lie more than {MAX_OFF_BONE_MM:g} mm "
+                                  f"from the bone ({shown}): are they from this CT, in LPS (not RAS) millimetres?")
+    spread = float(np.linalg.norm(points_lps.max(0) - points_lps.min(0)))
+    if spread < MIN_SPREAD_MM:
+        raise ReconstructionError(f"the {len(names)} skull landmarks span only {spread:.1f} mm (a skull spans some "
+                                  "200): are they all at one point?")  # fmt: skip
+
+
 def check_options(options: ReconstructOptions) -> None:
     """Raise if an option cannot mean anything (a radius that is not a positive number of mm, a direction that
     is not a finite non-zero vector)."""
@@ -236,6 +259,7 @@ def reconstruct(
 
     # Tissue-depth vectors (paper §3): q = s + d * n, n averaged over a radius.
     s = np.array([landmarks[i] for i in ids])
+    check_on_skull(ctx, ids, s)
     normals = ctx.normals_at(s, options.normal_radius_mm)
     depths: dict[str, dict[str, Any]] = {}
     d = np.zeros(len(ids))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -261,9 +262,44 @@ def test_evaluate_against_another_persons_ct_is_one_line_and_writes_nothing(cli_
 
     folder = tmp_path / "recon"
     shutil.copytree(cli_run[0], folder)
+    for name in ("metrics.json", "error_map.ply", "distances.csv", "report.html", "report.pdf"):
+        (folder / name).unlink(missing_ok=True)  # an earlier test may have evaluated this folder
     write_metaimage(head_phantom(scale=0.5, spacing=(1.9, 1.6, 2.4)).volume, tmp_path / "other.mha")
     capsys.readouterr()
     assert main(["evaluate", str(folder), "--truth", str(tmp_path / "other.mha")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the true skin has no point in the face region" in err[0], err
     assert not (folder / "metrics.json").exists() and not (folder / "report.html").exists()
+
+
+def _shifted_file(tmp_path, change):
+    doc = json.loads((SAMPLE / "skull_landmarks.mrk.json").read_text())
+    change(doc["markups"][0])
+    path = tmp_path / "lm.mrk.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize(("change", "expected"), [
+    # LPS numbers in a file labelled RAS: read as RAS, they land on the other side of the origin.
+    (lambda m: m.update(coordinateSystem="RAS"), r"skull landmarks lie more than 10 mm from the bone .* in LPS"),
+    (lambda m: [cp.update(position=[p + 1000.0 for p in cp["position"]]) for cp in m["controlPoints"]],
+     r"38 of 38 skull landmarks lie more than 10 mm from the bone \(\w+ 1\d\d\d mm"),
+])  # fmt: skip
+def test_landmarks_that_cannot_be_on_this_skull_are_one_line(tmp_path, capsys, change, expected):
+    out = tmp_path / "o"
+    rc = main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--no-preview",
+               "--landmarks", str(_shifted_file(tmp_path, change))])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert re.search(expected, err[0]), err[0]
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_landmarks_all_at_one_point_are_refused(sample_fit):
+    from facerecon.fitting.reconstruct import ReconstructionError, check_on_skull
+
+    ctx = sample_fit["ctx"]
+    point = sample_fit["landmarks"]["g"]
+    with pytest.raises(ReconstructionError, match=r"the 38 skull landmarks span only 0\.0 mm .* all at one point"):
+        check_on_skull(ctx, [f"p{k}" for k in range(38)], np.repeat(point[None], 38, axis=0))
