@@ -19,6 +19,7 @@ from facerecon.session import records, steps
 from facerecon.session.case import Case
 from facerecon.session.folder import case_from_extract_folder, case_from_reconstruction_folder
 from facerecon.session.provenance import sha256_file
+from facerecon.volume.files import check_writable_folder
 from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 
 PREVIEW = {"preview.png": "front and left renders: skull inside translucent skin"}
@@ -30,6 +31,7 @@ RECON_PREVIEW = {"preview.png": "front and left: reconstruction over the skull, 
 def extract(case: Case, out: Path, *, preview: bool = True, progress: Progress | None = None,
             cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
     """`facerecon extract`: the surfaces, ``preview.png`` and ``extract.json``."""
+    check_writable_folder(out)  # found now, not after the computation
     mon = monitor(progress, cancel)
     t0 = time.perf_counter()
     steps.extract(case, progress=scaled(mon, 0.0, 0.85))
@@ -81,6 +83,7 @@ def open_for_landmarks(input_path: Path, *, series_uid: str | None = None) -> tu
 def landmarks(case: Case, out: Path, *, source: dict[str, Any] | None = None, render: bool = True,
               progress: Progress | None = None, cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
     """`facerecon landmarks`: automatic skull landmarks, their markups, guides, picture and ``landmarks.json``."""
+    check_writable_folder(out)
     mon = monitor(progress, cancel)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
@@ -120,6 +123,7 @@ def reconstruct(case: Case, out: Path, *, landmarks_file: Path | None = None, gu
                 cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
     """`facerecon reconstruct`: the case's landmarks from `landmarks_file` or placed automatically, the guides
     from `guides_file` or measured with them; the fit; its files, pictures and ``reconstruction.json``."""
+    check_writable_folder(out)
     mon = monitor(progress, cancel)
     t0 = time.perf_counter()
     if landmarks_file is not None:
@@ -175,6 +179,7 @@ def evaluate(case: Case, folder: Path, *, record: dict[str, Any] | None = None, 
              cancel: CancelToken | None = None) -> tuple[dict[str, Any], Report]:  # fmt: skip
     """`facerecon evaluate`: compare with the true skin, write ``metrics.json``, ``error_map.ply``,
     ``distances.csv``, ``report.html`` and ``report.pdf`` into the reconstruction `folder`."""
+    check_writable_folder(folder)
     mon = monitor(progress, cancel)
     steps.evaluate(case, progress=scaled(mon, 0.0, 0.85))
     mon(0.85, "writing")

@@ -70,3 +70,25 @@ def readable(name: object) -> str:
         return text
     except UnicodeEncodeError:
         return os.fsencode(text).decode("utf-8", "replace")
+
+
+def check_writable_folder(folder: str | Path) -> Path:
+    """Make sure `folder` is (or can be made) a folder this process can write into, before a long computation
+    whose results would go there.
+
+    Raises
+    ------
+    OutputError
+        `folder` is a file, or cannot be created or written (read-only disk, permissions), in one line.
+    """
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise OutputError(folder, "it exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = _temporary(folder / "write-test", ".probe")
+        os.close(fd)
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(folder, exc.strerror or str(exc)) from None
+    return folder

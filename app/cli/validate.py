@@ -23,7 +23,7 @@ from typing import Any
 
 from facerecon.session import FaceReconError
 from facerecon.session.provenance import environment, write_json
-from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.files import atomic_write_bytes, check_writable_folder
 
 COLUMNS = ("case", "status", "within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm",
            "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "landmarks", "undefined_landmarks",
@@ -129,7 +129,7 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
     if missing:
         raise ValidateError(f"{missing[0]}: no such file or folder")
     cases = discover_cases(inputs, landmarks_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable_folder(out)
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
 

@@ -236,3 +236,20 @@ def test_names_with_accents_cjk_and_spaces_work_in_an_ascii_locale(tmp_path, pha
                           timeout=60)  # fmt: skip
     line = proc.stderr.decode("ascii").strip()
     assert proc.returncode == 2 and len(line.splitlines()) == 1 and "nicht da" in line, line
+
+
+@pytest.mark.parametrize("command", ["extract", "landmarks", "reconstruct"])
+def test_an_output_that_is_a_file_is_found_before_the_computation(tmp_path, phantom_mha, capsys, monkeypatch,
+                                                                  command):  # fmt: skip
+    from facerecon.session import steps
+
+    def never(*a, **k):
+        raise AssertionError("the CT was read although the output cannot be written")
+
+    monkeypatch.setattr(steps, "load_volume", never)
+    out = tmp_path / "taken"
+    out.write_text("a file the user had")
+    rc = main([command, str(phantom_mha), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err == [f"facerecon: error: {out}: cannot write: it exists and is not a folder"], err
+    assert out.read_text() == "a file the user had"
