@@ -4,7 +4,10 @@
 # the source tree being edited), and the package as users get it (non-editable) in build/installed: import-linter
 # reads the layers from it, and `make test` runs the installed-package tests against it too.
 
-PYTHON ?= python3
+# A Python >= 3.11 that every user can run: the system's (Debian's /usr/bin/python3) before one in a private
+# home (a pyenv under /root is mode 0700, and a venv made from it runs for root only).
+PYTHON ?= $(shell for p in /usr/bin/python3 /usr/local/bin/python3 python3; do \
+  if $$p -c 'import sys; assert sys.version_info >= (3, 11)' 2>/dev/null; then echo $$p; break; fi; done)
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out/demo

@@ -22,9 +22,34 @@ C. Ericson, *Real-Time Collision Detection*, Morgan Kaufmann 2005: §5.1.5 (clos
 from __future__ import annotations
 
 import math
+import os
+import tempfile
+from pathlib import Path
 
 import numpy as np
-from numba import njit
+
+
+def _cache_folder_for_numba() -> None:
+    """Give numba a cache folder it can write when neither its default (beside this file) nor the user's cache
+    folder is writable (another user of a root-installed checkout, no home): a per-user folder under the temporary
+    directory, so the kernels compile once per user and machine instead of failing (numba raises when it has no
+    place for its cache). Must run before numba is imported; an explicit NUMBA_CACHE_DIR is left alone."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    here = Path(__file__).resolve().parent
+    user = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") if os.environ.get("HOME") else None
+    for folder in (here / "__pycache__", here, user):
+        target = folder if folder is not None and folder.exists() else (folder.parent if folder else None)
+        if target is not None and os.access(target, os.W_OK | os.X_OK):
+            return
+    fallback = Path(tempfile.gettempdir()) / f"facerecon-numba-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+    fallback.mkdir(mode=0o700, exist_ok=True)
+    os.environ["NUMBA_CACHE_DIR"] = str(fallback)
+
+
+_cache_folder_for_numba()
+
+from numba import njit  # noqa: E402 - after the cache folder is settled
 
 LEAF_SIZE = 4
 # Past this depth a node is split at its median instead of its middle, so the depth stays below
