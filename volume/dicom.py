@@ -336,9 +336,12 @@ def _scan_folder(folder: Path, progress: Progress | None) -> _Scan:
             scan.non_dicom.append(name)
             continue
         except OSError as exc:
-            raise VolumeError(path, f"cannot read file: {exc.strerror or exc}") from exc
+            scan.unreadable.append(f"{name} ({exc.strerror or exc})")
+            continue
         except Exception as exc:  # noqa: BLE001 - pydicom raises many types on damaged headers
-            raise VolumeError(path, f"truncated or corrupt DICOM file: {_first_line(exc)}") from exc
+            # Its series cannot be told: refused below only if the chosen series seems to miss it.
+            scan.corrupt.append((None, path, _first_line(exc)))
+            continue
         if caught:
             scan.pydicom_warnings[path] = [str(w.message).splitlines()[0] for w in caught]
 
@@ -912,10 +915,12 @@ def read_dicom_series(
         raise VolumeError(path, f"truncated or corrupt DICOM file: {problem}")
     series = _choose_series(folder, scan, series_uid, notes)
     for uid, path, problem in scan.corrupt:
-        if uid is None or uid == series.uid:
+        if uid == series.uid:
             raise VolumeError(path, f"truncated or corrupt DICOM file: {problem}")
-    for _uid, path, problem in scan.corrupt:
-        notes.append(f"skipped truncated or corrupt file {path.relative_to(folder).as_posix()} ({problem})")
+    unknown = [(path, problem) for uid, path, problem in scan.corrupt if uid is None]
+    for uid, path, problem in scan.corrupt:
+        if uid is not None:
+            notes.append(f"skipped truncated or corrupt file {path.relative_to(folder).as_posix()} ({problem})")
     if scan.non_dicom:
         shown = ", ".join(scan.non_dicom[:3]) + (" ..." if len(scan.non_dicom) > 3 else "")
         notes.append(f"skipped {len(scan.non_dicom)} non-DICOM file(s) of {scan.n_checked} checked: {shown}")
@@ -959,6 +964,16 @@ def read_dicom_series(
     pydicom_notes: dict[Path, list[str]] = {}
     reader = _PixelReader(pydicom_notes)
     plan = _plan_geometry(folder, frames, notes, reader.values)
+    steps = plan.meta["slice_steps_mm"]
+    if unknown and steps["max"] > 1.5 * steps["median"]:
+        # A slice of the chosen series is missing, and a file whose header cannot be read is there: it is
+        # probably the missing slice, so the series itself is damaged (3D Slicer's import refuses it too).
+        path, problem = unknown[0]
+        raise VolumeError(path, f"truncated or corrupt DICOM file: {problem} (the series misses a slice where "
+                                "this file may belong)")  # fmt: skip
+    for path, problem in unknown:  # not needed by the chosen series: reported, as 3D Slicer's DICOM import does
+        notes.append(f"skipped unreadable file {path.relative_to(folder).as_posix()} ({problem}); the chosen "
+                     "series has no gap it could fill (an end slice it might be is not known)")  # fmt: skip
     hu, pixel_meta = _fill(plan, reader, progress, notes)
 
     used_files = {f.path for f in plan.frames}

@@ -811,3 +811,20 @@ def test_a_pipe_as_the_input_or_as_a_data_file_is_one_line(tmp_path: Path, hang_
                                     "ElementSpacing = 1 1 1\nElementDataFile = data.raw\n")  # fmt: skip
     with pytest.raises(VolumeError, match=r"h\.mhd: data file data\.raw is not a regular file"):
         load_volume(tmp_path / "h.mhd")
+
+
+def test_a_damaged_file_the_series_does_not_need_is_skipped_and_reported(tmp_path: Path) -> None:
+    """Like pydicom's UN_sequence.dcm beside one's CT: a file whose header cannot be parsed, when no slice of the
+    chosen series is missing, is skipped with a note (3D Slicer's import does so) instead of sinking the load."""
+    files = write_dicom_series(ramp_volume(), tmp_path / "s")
+    other = write_dicom_series(ramp_volume((4, 6, 6)), tmp_path / "other")  # another series, another study
+    (tmp_path / "s" / "other_damaged.dcm").write_bytes(other[0].read_bytes()[:600])  # cut in its header
+    vol = read_dicom_series(tmp_path / "s")
+    assert vol.shape_ijk == (12, 10, 8)
+    assert any("skipped unreadable file other_damaged.dcm" in w and "has no gap it could fill" in w
+               for w in vol.meta["warnings"])  # fmt: skip
+    # The same damage to a slice of the series (its slice is then missing): the series is refused.
+    (tmp_path / "s" / "other_damaged.dcm").unlink()
+    files[3].write_bytes(files[3].read_bytes()[:600])
+    with pytest.raises(VolumeError, match=r"IM00004\.dcm: truncated or corrupt DICOM file: .*misses a slice"):
+        read_dicom_series(tmp_path / "s")
