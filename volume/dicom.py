@@ -181,6 +181,11 @@ def _rescale(item: Dataset | None) -> tuple[float, float, bool, str | None]:
         )
     if not (math.isfinite(slope) and math.isfinite(intercept)) or slope == 0.0:
         return 1.0, 0.0, False, f"invalid RescaleSlope {slope!r} / RescaleIntercept {intercept!r}"
+    # 16-bit samples times the slope plus the intercept must give values a CT can hold (HU span some 4000);
+    # these bounds are far outside any scanner's (slope 1, intercept -1024 usually) and keep float32 finite.
+    if abs(slope) > 1e4 or abs(intercept) > 1e6:
+        return 1.0, 0.0, False, (f"implausible RescaleSlope {slope!r} / RescaleIntercept {intercept!r} (no CT "
+                                 "maps its samples that far)")  # fmt: skip
     return slope, intercept, True, None
 
 
