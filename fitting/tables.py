@@ -119,6 +119,8 @@ def _parse(path: Path, name: str) -> DepthTable:
         key = (row.get(key_col) or "").strip()
         if not key:
             raise TableError(f"{path}: row {lineno} has no {key_col}")
+        if key in values:  # two depths for one landmark: which one was meant cannot be guessed
+            raise TableError(f"{path}: row {lineno} repeats {key_col} {key!r}; each landmark needs one row")
         cells = {}
         for c in data_cols:
             cell = (row.get(c) or "").strip()

@@ -74,7 +74,7 @@ def readable(name: object) -> str:
 
 def check_writable_folder(folder: str | Path) -> Path:
     """Make sure `folder` is (or can be made) a folder this process can write into, before a long computation
-    whose results would go there.
+    whose results would go there (nothing is created).
 
     Raises
     ------
@@ -84,9 +84,15 @@ def check_writable_folder(folder: str | Path) -> Path:
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise OutputError(folder, "it exists and is not a folder")
+    # Nothing is created here (a run that fails later leaves no empty folder): the nearest folder that exists is
+    # the one the output will be made in, and a file is written there and removed to see that it can be.
+    there = folder
+    while not there.exists() and there != there.parent:
+        there = there.parent
+    if not there.is_dir():
+        raise OutputError(folder, f"{there} is a file, not a folder")
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, probe = _temporary(folder / "write-test", ".probe")
+        fd, probe = _temporary(there / "write-test", ".probe")
         os.close(fd)
         probe.unlink()
     except OSError as exc:

@@ -68,3 +68,12 @@ def test_unknown_table_and_bad_sex_build(tmp_path):
         t.depth("g", sex="F", build="athletic")
     with pytest.raises(TableError, match="no such file"):
         load_table(csv_path=tmp_path / "missing.csv")
+
+
+def test_a_table_that_gives_one_landmark_twice_is_refused(tmp_path):
+    from facerecon.fitting.tables import TableError, load_table
+
+    path = tmp_path / "mine.csv"
+    path.write_text("id,depth_mm\ng,5.0\nn,6.0\ng,7.5\n")
+    with pytest.raises(TableError, match=r"mine\.csv: row 4 repeats id 'g'; each landmark needs one row"):
+        load_table(csv_path=path)
