@@ -60,8 +60,7 @@ def extract(case: Case, out: Path, *, preview: bool = True, progress: Progress |
     step = case.timings.get("extract", {})
     timings = {"load": step.get("load", 0.0), "surfaces": step.get("surfaces", 0.0), **timings,
                "total": time.perf_counter() - t0}  # fmt: skip
-    record = records.extract_record(case, {**records.EXTRACT_OUTPUTS, **pictures})
-    record["timings_s"] = {**records._rounded(timings), **case.surfaces.info["timings_s"]}
+    record = records.extract_record(case, {**records.EXTRACT_OUTPUTS, **pictures}, timings)
     records.write_json(out / "extract.json", record)
     return record
 

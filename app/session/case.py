@@ -172,7 +172,7 @@ class Case:
         self.input_record: dict[str, Any] | None = None  # hash_input of the CT (cached)
         self._revision = {"landmarks": 0, "guides": 0}
         self._made: dict[str, dict[str, int]] = {}
-        self._skull_context: tuple[int, SkullContext] | None = None
+        self._skull_context: SkullContext | None = None
         self.volume_key: tuple | None = None  # (input, series) the volume was read from
 
     @classmethod
@@ -340,12 +340,13 @@ class Case:
         """The acceleration structures on the current skull (built once per extraction)."""
         if self.surfaces is None:
             raise LandmarkError("the skull is not extracted yet (run the extract step)")
-        key = id(self.surfaces)
-        if self._skull_context is None or self._skull_context[0] != key:
-            ctx = SkullContext(self.surfaces.skull, volume=self.volume,
-                               bone_level=self.surfaces.thresholds.bone if self.volume is not None else None)
-            self._skull_context = (key, ctx)
-        return self._skull_context[1]
+        ctx = self._skull_context
+        # Built again when the skull is another mesh, or the CT (which the skin-skull check asks) was read since.
+        if ctx is None or ctx.skull is not self.surfaces.skull or ctx.volume is not self.volume:
+            ctx = self._skull_context = SkullContext(
+                self.surfaces.skull, volume=self.volume,
+                bone_level=self.surfaces.thresholds.bone if self.volume is not None else None)
+        return ctx
 
     def input_hash(self) -> dict[str, Any]:
         """`hash_input` of the CT (computed once; the folder reader restores it)."""

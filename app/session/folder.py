@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -75,20 +76,34 @@ def _landmark_set(doc: dict[str, Any], points: np.ndarray) -> LandmarkSet:
 
 
 # --- save ------------------------------------------------------------------------------------------------------
-def case_files(case: Case) -> dict[str, bytes]:
-    """Every file of the case folder but ``case.json``, as bytes (computed before anything is written)."""
+#: The surfaces' PLY bytes and SHA-256, kept while their mesh lives: an autosave after each edit would otherwise
+#: serialise and hash ~12 MB of unchanged skin and skull every time (55 of its ~85 ms on the sample). The session
+#: never changes a mesh in place (every step makes new ones), so the mesh object identifies its bytes.
+_SURFACE_FILES: weakref.WeakKeyDictionary[Mesh, tuple[str, bytes, str]] = weakref.WeakKeyDictionary()
+
+
+def _surface_file(name: str, mesh: Mesh) -> tuple[bytes, str]:
+    cached = _SURFACE_FILES.get(mesh)
+    if cached is None or cached[0] != name:
+        data = b"".join(ply_bytes(mesh, comments=[f"facerecon case {name}", "positions float64"], double=True))
+        cached = _SURFACE_FILES[mesh] = (name, data, _sha(data))
+    return cached[1], cached[2]
+
+
+def case_files(case: Case) -> dict[str, tuple[bytes, str]]:
+    """Every file of the case folder but ``case.json``: ``{name: (bytes, sha256)}`` (computed before anything is
+    written)."""
     files: dict[str, bytes] = {}
+    surfaces: dict[str, tuple[bytes, str]] = {}
     if case.surfaces is not None:
         s = case.surfaces
-        for name, mesh in (("skin.ply", s.skin), ("skull.ply", s.skull)):
-            files[name] = b"".join(ply_bytes(mesh, comments=[f"facerecon case {name}", "positions float64"],
-                                             double=True))  # fmt: skip
+        surfaces = {name: _surface_file(name, mesh) for name, mesh in (("skin.ply", s.skin), ("skull.ply", s.skull))}
     lm = records.described_landmarks(case)
     confidence = {n: x.confidence for n, x in case.landmarks.items() if x.confidence is not None}
     files["skull_landmarks.mrk.json"] = markups_bytes(lm, name="skull landmarks",
                                                       provenance={"tool": "facerecon case", "confidence": confidence})
     if case.guides is not None:
-        files["guides.json"] = json.dumps(records.guides_document(case, {"tool": "facerecon case"}), indent=1).encode()
+        files["guides.json"] = records.guides_bytes(case, {"tool": "facerecon case"})
     r = case.reconstruction
     if r is not None:
         template = case.template
@@ -123,7 +138,7 @@ def case_files(case: Case) -> dict[str, bytes]:
                                               "truth_signed": ev.truth_signed, "truth_region": ev.truth_region})
         files["metrics.json"] = _json_bytes({**ev.metrics, "landmarks": c.landmark_depths, "units": "mm",
                                              "frame": "LPS"})  # fmt: skip
-    return files
+    return {**surfaces, **{name: (data, _sha(data)) for name, data in files.items()}}
 
 
 def case_document(case: Case, hashes: dict[str, str]) -> dict[str, Any]:
@@ -184,13 +199,13 @@ def save_case(case: Case, folder: str | Path) -> dict[str, str]:
     """
     folder = Path(folder)
     files = case_files(case)  # everything computed before the first write
-    hashes = {name: _sha(data) for name, data in files.items()}
+    hashes = {name: sha for name, (_, sha) in files.items()}
     folder.mkdir(parents=True, exist_ok=True)
     for name in [*files, "case.json"]:  # temporary files of a save that was killed mid-write
         for stale in folder.glob(f".{name}.*.part"):
             stale.unlink(missing_ok=True)
     previous = _previous_hashes(folder)
-    for name, data in files.items():
+    for name, (data, _) in files.items():
         if previous.get(name) != hashes[name] or not (folder / name).is_file():
             atomic_write_bytes(folder / name, [data])
     atomic_write_bytes(folder / "case.json", [_json_bytes(case_document(case, hashes))])

@@ -55,7 +55,8 @@ def input_record(case: Case) -> dict[str, Any]:
 
 
 # --- extract ---------------------------------------------------------------------------------------------------
-def extract_record(case: Case, outputs: dict[str, str]) -> dict[str, Any]:
+def extract_record(case: Case, outputs: dict[str, str], timings: dict[str, float]) -> dict[str, Any]:
+    """``extract.json``: `timings` are the command's own (loading, extraction, hashing, writing, preview)."""
     surfaces, volume = case.surfaces, case.volume
     c = case.extract_choice
     return {
@@ -69,7 +70,7 @@ def extract_record(case: Case, outputs: dict[str, str]) -> dict[str, Any]:
         "skull": surfaces.info["skull"],
         "foreign_objects": surfaces.info.get("foreign_objects"),
         "outputs": outputs,
-        "timings_s": {**_rounded(case.timings.get("extract", {})), **surfaces.info["timings_s"]},
+        "timings_s": {**_rounded(timings), **surfaces.info["timings_s"]},
         "environment": environment(),
     }
 
@@ -78,23 +79,13 @@ def mesh_comments(case: Case, tool: str) -> list[str]:
     return [f"facerecon {tool} of {case.title}", f"input sha256 {case.input_hash()['sha256']}"]
 
 
-def write_surfaces(case: Case, out: Path, *, double: bool = False) -> dict[str, str]:
-    """``skin.ply`` and ``skull.ply`` (float64 positions when `double`, as a case folder keeps them)."""
+def write_surfaces(case: Case, out: Path) -> dict[str, str]:
+    """``skin.ply`` and ``skull.ply`` as `facerecon extract` writes them."""
     s = case.surfaces
     comment = mesh_comments(case, "extract")
-    write_ply(s.skin, out / "skin.ply", comments=comment + [f"skin iso-level {s.thresholds.skin:.1f}"], double=double)
-    write_ply(s.skull, out / "skull.ply", comments=comment + [f"bone iso-level {s.thresholds.bone:.1f}"],
-              double=double)  # fmt: skip
+    write_ply(s.skin, out / "skin.ply", comments=comment + [f"skin iso-level {s.thresholds.skin:.1f}"])
+    write_ply(s.skull, out / "skull.ply", comments=comment + [f"bone iso-level {s.thresholds.bone:.1f}"])
     return dict(EXTRACT_OUTPUTS)
-
-
-def write_extract(case: Case, out: Path, *, pictures: dict[str, str] | None = None) -> dict[str, Any]:
-    """What `facerecon extract` writes: the two surfaces and ``extract.json`` (listing `pictures` too)."""
-    out.mkdir(parents=True, exist_ok=True)
-    files = write_surfaces(case, out)
-    record = extract_record(case, {**files, **(pictures or {})})
-    write_json(out / "extract.json", record)
-    return record
 
 
 # --- landmarks -------------------------------------------------------------------------------------------------
@@ -125,6 +116,11 @@ def guides_document(case: Case, provenance: dict[str, Any]) -> dict[str, Any]:
             "notes": (g.info.get("notes") if g else None) or {}, "facerecon": provenance}  # fmt: skip
 
 
+def guides_bytes(case: Case, provenance: dict[str, Any]) -> bytes:
+    """``guides.json`` as the commands and the case folder write it."""
+    return json.dumps(guides_document(case, provenance), indent=1).encode()
+
+
 def write_landmark_files(case: Case, out: Path, provenance: dict[str, Any]) -> dict[str, str]:
     """``skull_landmarks.mrk.json`` (all 38, with reasons and confidences) and ``guides.json``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -133,7 +129,7 @@ def write_landmark_files(case: Case, out: Path, provenance: dict[str, Any]) -> d
     write_markups(described_landmarks(case), out / "skull_landmarks.mrk.json",
                   name="automatic skull landmarks" if automatic else "skull landmarks",
                   provenance={**provenance, "automatic": automatic, "confidence": confidence})  # fmt: skip
-    atomic_write_bytes(out / "guides.json", [json.dumps(guides_document(case, provenance), indent=1).encode()])
+    atomic_write_bytes(out / "guides.json", [guides_bytes(case, provenance)])
     return {k: v for k, v in LANDMARK_OUTPUTS.items() if k != "landmarks.json"}
 
 
@@ -255,7 +251,7 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
 
 
 def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | None = None,
-                         timings: dict[str, float] | None = None, double: bool = False) -> dict[str, Any]:  # fmt: skip
+                         timings: dict[str, float] | None = None) -> dict[str, Any]:  # fmt: skip
     """What `facerecon reconstruct` writes: the head as PLY and OBJ, the skull landmarks (all of them, with
     confidences, and the guides when automatic), the skin targets, and ``reconstruction.json`` last."""
     out.mkdir(parents=True, exist_ok=True)
@@ -264,7 +260,7 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     comments = mesh_comments(case, "reconstruct") + [f"template {template.info.get('version')}",
                                                      f"table {table.name} {t.sex} {t.build}"]  # fmt: skip
     write_ply(result.mesh, out / "reconstruction.ply", comments=comments,
-              vertex_scalars={"region": template.region.astype(np.float32)}, double=double)  # fmt: skip
+              vertex_scalars={"region": template.region.astype(np.float32)})  # fmt: skip
     write_obj(result.mesh, template.uv, template.face_uv, out / "reconstruction.obj", comments)
     prov = reconstruction_provenance(case)
     files: dict[str, str] = {
