@@ -246,8 +246,14 @@ def read_markups(path: str | Path) -> LandmarkSet:
         pts.append(p)
         status.append(st)
         desc.append(cp.get("description", ""))
+    return _landmarks_of_file(path, names, pts, status, desc)
+
+
+def _landmarks_of_file(path: Path, names: list[str], points: list[np.ndarray], status: list[str],
+                       descriptions: list[str]) -> LandmarkSet:  # fmt: skip
+    """The LandmarkSet read from `path` (LPS); a set that cannot be (duplicate names, ...) names the file."""
     try:
-        return LandmarkSet(names, np.array(pts).reshape(-1, 3), status, desc, {"source": str(path)})
+        return LandmarkSet(names, np.array(points).reshape(-1, 3), status, descriptions, {"source": str(path)})
     except LandmarkError as exc:
         raise LandmarkError(f"{path}: {exc}") from None
 
@@ -315,7 +321,4 @@ def read_fcsv(path: str | Path) -> LandmarkSet:
         names.append(rec.get("label") or f"point-{n}")
         pts.append(p)
         desc.append(rec.get("desc", ""))
-    try:
-        return LandmarkSet(names, np.array(pts).reshape(-1, 3), ["defined"] * len(names), desc, {"source": str(path)})
-    except LandmarkError as exc:
-        raise LandmarkError(f"{path}: {exc}") from None
+    return _landmarks_of_file(path, names, pts, ["defined"] * len(names), desc)

@@ -20,7 +20,7 @@ from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 
 from .extra import extra_skull_points, partner_rays, skin_partners
-from .frame import head_frame
+from .frame import HeadFrame, head_frame
 from .geometry import ClosestPoint, RayCaster, smoothed_normals
 from .hints import Guides, HintOptions, apply_hints
 from .landmarks import LandmarkSet, load_catalogue, skin_only_ids, skull_landmark_ids
@@ -108,7 +108,7 @@ class HintBase:
     skin_only: list[str]
     skin_only_source: np.ndarray  # (S, 3) aligned template positions of the skin-only landmarks
     skull_points: dict[str, np.ndarray]
-    frame: Any  # HeadFrame
+    frame: HeadFrame
 
 
 def rewarp(result: Reconstruction, name: str, target_lps: np.ndarray) -> Mesh:
@@ -203,6 +203,18 @@ def check_on_skull(ctx: SkullContext, names: list[str], points_lps: np.ndarray) 
                                   "200): are they all at one point?")  # fmt: skip
 
 
+def depth_directions(ctx: SkullContext, options: ReconstructOptions, names: list[str],
+                     points_lps: np.ndarray) -> np.ndarray:  # fmt: skip
+    """(N, 3) unit tissue-depth directions (paper §3): the skull normal averaged over `normal_radius_mm`, or the
+    landmark's overridden direction."""
+    normals = ctx.normals_at(points_lps, options.normal_radius_mm)
+    for k, name in enumerate(names):
+        if name in options.direction_overrides:
+            v = np.asarray(options.direction_overrides[name], float)
+            normals[k] = v / np.linalg.norm(v)
+    return normals
+
+
 def check_options(options: ReconstructOptions) -> None:
     """Raise if an option cannot mean anything (a radius that is not a positive number of mm, a direction that
     is not a finite non-zero vector)."""
@@ -260,15 +272,13 @@ def reconstruct(
     # Tissue-depth vectors (paper §3): q = s + d * n, n averaged over a radius.
     s = np.array([landmarks[i] for i in ids])
     check_on_skull(ctx, ids, s)
-    normals = ctx.normals_at(s, options.normal_radius_mm)
+    normals = depth_directions(ctx, options, ids, s)
     depths: dict[str, dict[str, Any]] = {}
     d = np.zeros(len(ids))
     for k, i in enumerate(ids):
         value, source = table.depth(i, sex=options.sex, build=options.build, allow_fallback=options.allow_fallback)
         d[k] = value
         if i in options.direction_overrides:
-            v = np.asarray(options.direction_overrides[i], float)
-            normals[k] = v / np.linalg.norm(v)
             source += "; direction overridden"
         depths[i] = {"depth_mm": value, "source": source, "normal": normals[k].round(5).tolist()}
         if source.startswith("fallback"):
@@ -416,11 +426,7 @@ def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions
         point = np.asarray(skull_point_lps, float).reshape(3)
         if not np.all(np.isfinite(point)):
             raise ReconstructionError(f"{landmark!r}: the new skull point must be 3 finite numbers, got {point}")
-        if landmark in options.direction_overrides:
-            v = np.asarray(options.direction_overrides[landmark], float)
-            normal = v / np.linalg.norm(v)
-        else:
-            normal = ctx.normals_at(point[None], options.normal_radius_mm)[0]
+        normal = depth_directions(ctx, options, [landmark], point[None])[0]
         d = float(depths[landmark]["depth_mm"])
         target[hb.pair_names.index(landmark)] = point + d * normal
         depths[landmark] = {**depths[landmark], "normal": normal.round(5).tolist()}
