@@ -6,6 +6,7 @@ the volume's affine, then oriented so that normals point outwards (towards lower
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,7 +18,7 @@ from . import _vtk
 from .errors import SurfaceError
 from .mesh import Mesh
 from .model import Volume
-from .progress import Progress
+from .progress import Progress, tick
 
 #: Bone level as a fraction of the soft-tissue/air gap above the soft-tissue mode. On a calibrated scanner the
 #: gap is ~1000 HU and this gives ~+400 HU, the usual level for skulls that keeps thin orbital and nasal bone
@@ -388,9 +389,7 @@ def extract_surfaces(
     SurfaceError
         When a level lies outside the data or yields no surface.
     """
-    def report(fraction: float, message: str) -> None:
-        if progress is not None:
-            progress(fraction, message)
+    report = functools.partial(tick, progress)
 
     timings: dict[str, float] = {}
     t = time.perf_counter()

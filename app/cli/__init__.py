@@ -143,15 +143,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 
-def _progress(label: str):
-    from facerecon.cli.progress import TerminalProgress
-
-    return TerminalProgress(label)
-
-
 def _run(label: str, fn, *args, **kwargs):
     """Run a job with a terminal progress line (drawn on a TTY only)."""
-    progress = _progress(label)
+    from facerecon.cli.progress import TerminalProgress
+
+    progress = TerminalProgress(label)
     try:
         return fn(*args, progress=progress, **kwargs)
     finally:
@@ -218,10 +214,10 @@ def _reconstruct_case(args: argparse.Namespace):
     return Case.open(args.input, extract=ExtractChoice(series_uid=args.series), table=table, fit=fit)
 
 
-def _cmd_reconstruct(args: argparse.Namespace, case=None) -> int:
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
     from facerecon import jobs
 
-    case = case or _reconstruct_case(args)
+    case = _reconstruct_case(args)
     record = _run("reconstruct", jobs.reconstruct, case, args.out, landmarks_file=args.landmarks,
                   guides_file=args.guides, preview=not args.no_preview)  # fmt: skip
     print_reconstruction(record, args.out, preview=not args.no_preview)
@@ -253,11 +249,10 @@ def print_reconstruction(record: dict, out: Path, *, preview: bool) -> None:
     say(f"total {record['timings_s']['total']:.1f} s")
 
 
-def _cmd_evaluate(args: argparse.Namespace, case=None, record=None) -> int:
+def _cmd_evaluate(args: argparse.Namespace) -> int:
     from facerecon import jobs
 
-    if case is None:
-        case, record = jobs.open_reconstruction(args.folder, truth=args.truth)
+    case, record = jobs.open_reconstruction(args.folder, truth=args.truth)
     metrics, report = _run("evaluate", jobs.evaluate, case, args.folder, record=record)
     print_evaluation(metrics, report, args.folder)
     return 0

@@ -83,26 +83,26 @@ class CaseController(QObject):
         self._queue = []
         self.save_now()  # the case folder exists as soon as the case is open
         if self.case.surfaces is None or not self.case.is_current("surfaces"):
-            self.enqueue("extract", lambda c, p, t: steps.extract(c, progress=p, cancel=t))
+            self.enqueue("extract", steps.extract)
         elif self.case.volume is None and self.case.input is not None and self.case.input.exists():
-            self.enqueue("load", lambda c, p, t: steps.load(c, progress=p, cancel=t))
+            self.enqueue("load", steps.load)
         if landmarks is not None:
             self.import_landmarks(landmarks)
         elif automatic and not self.case.defined_landmarks():
-            self.enqueue("detect", lambda c, p, t: steps.detect(c, progress=p, cancel=t))
+            self.detect()
         if self.case.reconstruction is None or not self.case.is_current("reconstruction"):
-            self.enqueue("fit", self._fit_if_possible)
+            self.fit()
         self._next()
         self.schedule_save()
 
-    def _fit_if_possible(self, case: Case, progress, cancel):
+    def _fit_if_possible(self, case: Case, *, progress, cancel):
         if case.defined_landmarks():
             return steps.fit(case, progress=progress, cancel=cancel)
         return None
 
     # --- background steps -----------------------------------------------------------------------------------
     def enqueue(self, name: str, fn: Callable) -> None:
-        """Run `fn(case, progress, cancel)` after the steps already queued, off the GUI thread."""
+        """Run the step `fn(case, *, progress, cancel)` after those already queued, off the GUI thread."""
         self._queue.append((name, fn))
         if self.busy is None:
             self._next()
@@ -119,7 +119,7 @@ class CaseController(QObject):
 
         def work() -> None:
             try:
-                result = fn(case, lambda f, m: bridge.progress.emit(float(f), f"{name}: {m}"), token)
+                result = fn(case, progress=lambda f, m: bridge.progress.emit(float(f), f"{name}: {m}"), cancel=token)
             except Cancelled:
                 bridge.failed.emit(name, "", "cancelled")
             except FaceReconError as exc:
@@ -286,10 +286,10 @@ class CaseController(QObject):
         self.enqueue("fit", self._fit_if_possible)
 
     def detect(self) -> None:
-        self.enqueue("detect", lambda c, p, t: steps.detect(c, progress=p, cancel=t))
+        self.enqueue("detect", steps.detect)
 
     def evaluate(self) -> None:
-        self.enqueue("evaluate", lambda c, p, t: steps.evaluate(c, progress=p, cancel=t))
+        self.enqueue("evaluate", steps.evaluate)
 
     # --- files ----------------------------------------------------------------------------------------------
     def import_guides(self, path: str | Path) -> None:

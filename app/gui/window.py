@@ -4,7 +4,6 @@ mouse, progress and Cancel, and error dialogs with the one-line message and the 
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -306,10 +305,3 @@ class MainWindow(QMainWindow):
         self.view3d.close()
         super().closeEvent(event)
 
-
-def wait_until(predicate, timeout_s: float) -> bool:
-    end = time.perf_counter() + timeout_s
-    while not predicate() and time.perf_counter() < end:
-        QApplication.processEvents()
-        time.sleep(0.005)
-    return predicate()
