@@ -19,12 +19,13 @@ from facerecon.session import records, steps
 from facerecon.session.case import Case
 from facerecon.session.folder import case_from_extract_folder, case_from_reconstruction_folder
 from facerecon.session.provenance import sha256_file
-from facerecon.volume.files import check_writable_folder
+from facerecon.volume.files import check_writable_folder, result_set
 from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 
 PREVIEW = {"preview.png": "front and left renders: skull inside translucent skin"}
 LANDMARKS_PICTURE = {"landmarks.png": "labelled front and side views of the skull in the head's own frame, "
                                       "coloured by confidence"}  # fmt: skip
+RECONSTRUCTION_READ = ("reconstruction.ply", "reconstruction.json", "skull_landmarks.mrk.json")  # by evaluate
 RECON_PREVIEW = {"preview.png": "front and left: reconstruction over the skull, and over the true skin"}
 
 
@@ -38,8 +39,13 @@ def extract(case: Case, out: Path, *, preview: bool = True, progress: Progress |
     t = time.perf_counter()
     case.input_hash()
     timings = {"hash": time.perf_counter() - t}
-    out.mkdir(parents=True, exist_ok=True)
     mon(0.87, "writing surfaces")
+    with result_set(out, replaces=records.replaced_by("extract.json", out)) as staged:
+        return _write_extract(case, staged, preview, mon, t0, timings)
+
+
+def _write_extract(case: Case, out: Path, preview: bool, mon: Progress, t0: float,
+                   timings: dict[str, float]) -> dict[str, Any]:  # fmt: skip
     t = time.perf_counter()
     records.write_surfaces(case, out)
     timings["write_meshes"] = time.perf_counter() - t
@@ -61,7 +67,7 @@ def extract(case: Case, out: Path, *, preview: bool = True, progress: Progress |
     timings = {"load": step.get("load", 0.0), "surfaces": step.get("surfaces", 0.0), **timings,
                "total": time.perf_counter() - t0}  # fmt: skip
     record = records.extract_record(case, {**records.EXTRACT_OUTPUTS, **pictures}, timings)
-    records.write_json(out / "extract.json", record)
+    records.write_json(out / "extract.json", records.sealed(record, out))
     return record
 
 
@@ -97,14 +103,15 @@ def landmarks(case: Case, out: Path, *, source: dict[str, Any] | None = None, re
             "atlas": records.atlas_provenance()}  # fmt: skip
     mon(0.85, "writing")
     t = time.perf_counter()
-    files = records.write_landmark_files(case, out, prov)
-    if render:
-        render_landmark_picture(case, out / "landmarks.png", "facerecon landmarks", prov)
-        files.update(LANDMARKS_PICTURE)
-    timings["write_and_render"] = time.perf_counter() - t
-    timings["total"] = time.perf_counter() - t0
-    record = records.landmarks_record(case, source or {}, files, timings)
-    records.write_json(out / "landmarks.json", record)
+    with result_set(out, replaces=records.replaced_by("landmarks.json", out)) as staged:
+        files = records.write_landmark_files(case, staged, prov)
+        if render:
+            render_landmark_picture(case, staged / "landmarks.png", "facerecon landmarks", prov)
+            files.update(LANDMARKS_PICTURE)
+        timings["write_and_render"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t0
+        record = records.landmarks_record(case, source or {}, files, timings)
+        records.write_json(staged / "landmarks.json", records.sealed(record, staged))
     return record
 
 
@@ -145,11 +152,16 @@ def reconstruct(case: Case, out: Path, *, landmarks_file: Path | None = None, gu
     timings.update(skull_context=fit_t["skull_context"], reconstruct=fit_t["reconstruct"],
                    versus_true_skin=fit_t["versus_true_skin"])
     mon(0.9, "writing")
-    out.mkdir(parents=True, exist_ok=True)
+    with result_set(out, replaces=records.replaced_by("reconstruction.json", out)) as staged:
+        return _write_reconstruction(case, staged, landmarks_file is None, preview, t0, timings)
+
+
+def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool, t0: float,
+                          timings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
     pictures: dict[str, str] = {}
     if preview:
         t = time.perf_counter()
-        if landmarks_file is None:
+        if automatic:
             prov = {**records.reconstruction_provenance(case), "atlas": records.atlas_provenance()}
             render_landmark_picture(case, out / "landmarks.png", "facerecon landmarks", prov)
             pictures.update(LANDMARKS_PICTURE)
@@ -182,8 +194,11 @@ def evaluate(case: Case, folder: Path, *, record: dict[str, Any] | None = None, 
     mon = monitor(progress, cancel)
     steps.evaluate(case, progress=scaled(mon, 0.0, 0.85))
     mon(0.85, "writing")
-    metrics = records.write_evaluation(case, folder)
-    return metrics, write_evaluation_report(case, folder, metrics, record=record, progress=scaled(mon, 0.9, 1.0))
+    had_pdf = (folder / "report.pdf").exists()
+    with result_set(folder, replaces=records.replaced_by("metrics.json", folder), reads=RECONSTRUCTION_READ) as staged:
+        metrics = records.write_evaluation(case, staged)
+        report = write_evaluation_report(case, staged, metrics, record=record, progress=scaled(mon, 0.9, 1.0))
+    return metrics, _moved(report, folder, had_pdf)
 
 
 def write_evaluation_report(case: Case, folder: Path, metrics: dict[str, Any], *, record: dict[str, Any] | None = None,
@@ -220,7 +235,18 @@ def write_case_report(case: Case, folder: Path, *, progress: Progress | None = N
     mon = monitor(progress, None)
     if case.comparison is None or not case.is_current("evaluation"):
         steps.evaluate(case, progress=scaled(mon, 0.0, 0.5))
-    folder.mkdir(parents=True, exist_ok=True)
-    record = records.write_reconstruction(case, folder, timings=case.timings.get("fit", {}))
-    metrics = records.write_evaluation(case, folder)
-    return metrics, write_evaluation_report(case, folder, metrics, record=record, progress=scaled(mon, 0.6, 1.0))
+    had_pdf = (folder / "report.pdf").exists()
+    with result_set(folder, replaces=records.replaced_by("reconstruction.json", folder)) as staged:
+        record = records.write_reconstruction(case, staged, timings=case.timings.get("fit", {}))
+        metrics = records.write_evaluation(case, staged)
+        report = write_evaluation_report(case, staged, metrics, record=record, progress=scaled(mon, 0.6, 1.0))
+    return metrics, _moved(report, folder, had_pdf)
+
+
+def _moved(report: Report, folder: Path, had_pdf: bool) -> Report:
+    """`report` as it is once its result set is in `folder` (which had a PDF before if `had_pdf`)."""
+    problem = report.pdf_problem
+    if problem:  # the set replaced the older PDF, which would contradict the new page
+        problem = problem.replace(str(report.html.parent), str(folder)) + ("; the older one was removed" if had_pdf
+                                                                            else "")  # fmt: skip
+    return Report(folder / report.html.name, report.pdf and folder / report.pdf.name, problem)

@@ -23,11 +23,12 @@ from typing import Any
 
 from facerecon.session import FaceReconError
 from facerecon.session.provenance import environment, write_json
-from facerecon.volume.files import atomic_write_bytes, check_writable_folder
+from facerecon.volume.files import atomic_write_bytes, check_writable_folder, result_set
 
 COLUMNS = ("case", "status", "within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm",
            "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "landmarks", "undefined_landmarks",
            "low_confidence_landmarks", "seconds", "input", "error")  # fmt: skip
+SUMMARY_FILES = ("cases.csv", "summary.json")
 SUMMARY_KEYS = ("within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm", "hausdorff_mm")
 
 
@@ -165,6 +166,7 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
     summary = {**summarise(rows), "parallel": how, "seconds": round(time.perf_counter() - t0, 2),
                "parameters": {"sex": sex, "build": build, "landmarks_dir": str(landmarks_dir or "")},
                "environment": environment()}  # fmt: skip
-    atomic_write_bytes(out / "cases.csv", [_table(rows)])
-    write_json(out / "summary.json", summary)
+    with result_set(out, replaces=SUMMARY_FILES) as staged:  # the table and its summary as one set
+        atomic_write_bytes(staged / "cases.csv", [_table(rows)])
+        write_json(staged / "summary.json", summary)
     return summary

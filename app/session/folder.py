@@ -36,7 +36,7 @@ from facerecon.fitting.hints import Guides, HintOptions, load_guides
 from facerecon.fitting.landmarks import LandmarkSet, markups_bytes, read_markups
 from facerecon.fitting.reconstruct import HintBase, Reconstruction
 from facerecon.volume.errors import FaceReconError
-from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.files import atomic_write_bytes, settle
 from facerecon.volume.mesh import Mesh, ply_bytes, read_ply
 from facerecon.volume.surfaces import Surfaces, Thresholds
 
@@ -366,10 +366,21 @@ def _reconstruction(folder: Path) -> tuple[Reconstruction, dict | None]:
 
 
 # --- the folders the commands write ----------------------------------------------------------------------------
+def check_sealed(folder: Path, record: dict[str, Any], record_name: str, names: tuple[str, ...]) -> None:
+    """Refuse files among `names` in `folder` that are not the ones `record_name` describes (changed since, or
+    copied in from another run). Records written before hashes were kept are trusted as they are."""
+    hashes = record.get("outputs_sha256", {})
+    for name in names:
+        if name in hashes and (folder / name).is_file() and sha256_file(folder / name) != hashes[name]:
+            raise CaseFolderError(f"{folder / name}: not the file {record_name} describes (changed since, or copied "
+                                  "from another run); run the command again")  # fmt: skip
+
+
 def case_from_extract_folder(folder: str | Path) -> tuple[Case, dict[str, Any]]:
     """A case holding the surfaces a `facerecon extract` folder has (its CT is not read); returns it and the
     extract record."""
     folder = Path(folder)
+    settle(folder)
     try:
         record = json.loads((folder / "extract.json").read_text(encoding="utf-8"))
         skull = read_ply(folder / "skull.ply")
@@ -383,6 +394,7 @@ def case_from_extract_folder(folder: str | Path) -> tuple[Case, dict[str, Any]]:
     except (OSError, KeyError, TypeError, ValueError) as exc:
         raise CaseFolderError(f"{folder}: not a usable `facerecon extract` folder (needs extract.json and "
                               f"skull.ply): {exc}") from None  # fmt: skip
+    check_sealed(folder, record, "extract.json", ("skull.ply", "skin.ply"))
     case.axes_known = bool(vol.get("meta", {}).get("orientation_known", True))
     case.input_record = {k: v for k, v in record["input"].items() if k != "format"}
     case.surfaces = Surfaces(skin, skull, thresholds, {"parameters": record.get("parameters", {})})
@@ -395,6 +407,7 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
     choices (the CT is read again by the steps that need it, extracted at the levels the reconstruction used);
     returns it and the reconstruction record."""
     folder = Path(folder)
+    settle(folder)
     record_path = folder / "reconstruction.json"
     if not record_path.is_file():
         raise CaseFolderError(f"{folder}: not a reconstruction folder (no reconstruction.json); "
@@ -403,6 +416,7 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
         record = json.loads(record_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise CaseFolderError(f"{record_path}: unreadable reconstruction record ({exc})") from None
+    check_sealed(folder, record, "reconstruction.json", ("reconstruction.ply", "skull_landmarks.mrk.json"))
     try:
         p = record["parameters"]
         th = p.get("thresholds", {})

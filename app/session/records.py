@@ -36,6 +36,37 @@ LANDMARK_OUTPUTS = {
     "landmarks.json": "confidences, reasons, orientation (midsagittal plane, Frankfort horizontal, rotation from the "
                       "scanner axes), registration figures, timings and provenance",
 }  # fmt: skip
+EVALUATE_FILES = ("error_map.ply", "distances.csv", "metrics.json", "report.html", "report.pdf")
+# Each command's files, in the order the commands build on each other, with the record that marks a folder as one
+# of its results. A run replaces its own files and those of the later commands made in the same folder (they were
+# made from what it replaces); the files of the earlier commands stay.
+RESULT_SETS = (
+    ("extract.json", (*EXTRACT_OUTPUTS, "preview.png", "extract.json")),
+    ("landmarks.json", (*LANDMARK_OUTPUTS, "landmarks.png")),
+    ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", "reconstruction.ply", "reconstruction.obj",
+                             "skin_targets.mrk.json", "preview.png", "reconstruction.json")),
+    ("metrics.json", EVALUATE_FILES),
+)  # fmt: skip
+
+
+def replaced_by(record_name: str, folder: Path) -> set[str]:
+    """The files a run that writes `record_name` (``extract.json``, ...) replaces in `folder` (see RESULT_SETS)."""
+    names = [r for r, _ in RESULT_SETS]
+    later = RESULT_SETS[names.index(record_name):]
+    out = set(later[0][1])
+    for record, files in later[1:]:
+        if (folder / record).is_file():
+            out.update(files)
+    return out
+
+
+def sealed(record: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """`record` with the SHA-256 of each of its outputs already written in `folder`, so a reader can tell that
+    the files it finds are the ones this record describes (:func:`facerecon.session.folder.check_sealed`)."""
+    hashes = {name: sha256_file(folder / name) for name in record.get("outputs", {}) if (folder / name).is_file()}
+    return {**record, "outputs_sha256": hashes}
+
+
 def _rounded(timings: dict[str, float]) -> dict[str, float]:
     return {k: round(v, 3) for k, v in timings.items()}
 
@@ -277,7 +308,7 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     write_markups(result.skin_targets, out / "skin_targets.mrk.json", name="skin targets", provenance=prov)
     files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
     files.update(pictures or {})
-    record = reconstruction_record(case, files, timings or {})
+    record = sealed(reconstruction_record(case, files, timings or {}), out)
     write_json(out / "reconstruction.json", record)
     return record
 
