@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
 import sys
 from datetime import UTC, datetime
@@ -34,8 +35,10 @@ def hash_input(path: str | Path, extra_files: list[str | Path] | tuple = ()) -> 
     record: dict[str, Any] = {"path": str(path.resolve())}
     if path.is_dir():
         files = sorted(p for p in path.rglob("*") if p.is_file())
-        lines = "".join(f"{sha256_file(f)}  {f.relative_to(path).as_posix()}\n" for f in files)
-        record.update(sha256=hashlib.sha256(lines.encode()).hexdigest(), method="sha256 of sorted per-file list",
+        # The names as the file system has them (bytes): a name that is not UTF-8 is hashed, not refused.
+        lines = b"".join(f"{sha256_file(f)}  ".encode() + os.fsencode(f.relative_to(path).as_posix()) + b"\n"
+                         for f in files)  # fmt: skip
+        record.update(sha256=hashlib.sha256(lines).hexdigest(), method="sha256 of sorted per-file list",
                       files=len(files), bytes=sum(f.stat().st_size for f in files))  # fmt: skip
     else:
         record.update(sha256=sha256_file(path), method="sha256 of the file", files=1, bytes=path.stat().st_size)

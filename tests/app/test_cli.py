@@ -238,6 +238,29 @@ def test_names_with_accents_cjk_and_spaces_work_in_an_ascii_locale(tmp_path, pha
     assert proc.returncode == 2 and len(line.splitlines()) == 1 and "nicht da" in line, line
 
 
+def test_undecodable_file_names_inside_a_dicom_folder_work_in_an_ascii_locale(tmp_path, small_phantom):
+    """A slice whose file name is not UTF-8 (bytes from another system's encoding) is read like the others, and a
+    stray file with such a name that is not DICOM is skipped and reported readably, in an ASCII locale."""
+    import os
+
+    from facerecon.volume.dicom import write_dicom_series
+
+    folder = tmp_path / "series"
+    files = write_dicom_series(small_phantom.volume, folder)
+    os.rename(files[3], os.fsencode(folder) + b"/Sch\xe4del_\xff.dcm")  # Latin-1 bytes: not UTF-8
+    (Path(os.fsdecode(os.fsencode(folder) + b"/notiz_\xfc.txt"))).write_bytes(b"not a DICOM file")
+    out = tmp_path / "out"
+    env = {**os.environ, "LC_ALL": "C", "LANG": "C", "PYTHONUTF8": "0", "PYTHONIOENCODING": "ascii"}
+    exe = Path(sys.executable).with_name("facerecon")
+    proc = subprocess.run([str(exe), "extract", str(folder), "--out", str(out), "--no-preview"], env=env,
+                          capture_output=True, timeout=300)  # fmt: skip
+    err = proc.stderr.decode("ascii")  # nothing the terminal cannot show
+    assert proc.returncode == 0, err
+    record = json.loads((out / "extract.json").read_text(encoding="utf-8"))
+    assert record["volume"]["shape_ijk"][2] == len(files)  # every slice, the renamed one too
+    assert "notiz_" in proc.stdout.decode("ascii") + err  # the stray file is reported, its name shown
+
+
 @pytest.mark.parametrize("command", ["extract", "landmarks", "reconstruct"])
 def test_an_output_that_is_a_file_is_found_before_the_computation(tmp_path, phantom_mha, capsys, monkeypatch,
                                                                   command):  # fmt: skip

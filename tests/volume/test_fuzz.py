@@ -80,6 +80,26 @@ def write_what_pydicom_would_refuse(monkeypatch):
     monkeypatch.setattr(config.settings, "reading_validation_mode", config.IGNORE)
 
 
+def _set_element(f: Path, keyword: str, value: object) -> None:
+    """Give the element `value` in file `f`; a value pydicom refuses to write (letters in a DS or IS) is written
+    as a number of the same length and then replaced in the file's bytes, as a damaged file would have it."""
+    ds = pydicom.dcmread(f)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            setattr(ds, keyword, value)
+            ds.save_as(f, enforce_file_format=False)
+            return
+        except (ValueError, TypeError, OverflowError):
+            text = str(value).ljust(10)  # a text of 10 or more characters cannot occur by chance elsewhere
+            stand_in = "1357913579135791"[: len(text)]
+            setattr(ds, keyword, stand_in)
+            ds.save_as(f, enforce_file_format=False)
+    raw = f.read_bytes()
+    assert raw.count(stand_in.encode()) == 1
+    f.write_bytes(raw.replace(stand_in.encode(), text.encode()))
+
+
 @pytest.fixture
 def no_hang():
     faulthandler.dump_traceback_later(60, exit=True)  # a read that blocks fails the run instead of hanging CI
@@ -106,14 +126,7 @@ def test_mutated_dicom_headers_load_sanely_or_fail_in_one_line(tmp_path, no_hang
                 raw = raw.replace(uid, b"1.2.840.10008.1.2.5\x00"[: len(uid)], 1)
             f.write_bytes(raw)
         else:
-            ds = pydicom.dcmread(f)
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    setattr(ds, keyword, value)
-                    ds.save_as(f, enforce_file_format=False)
-            except (ValueError, TypeError, OverflowError):
-                pytest.skip(f"pydicom refuses to write {label}")
+            _set_element(f, keyword, value)
     try:
         outcome = load_volume(tmp_path / "s")
     except VolumeError as exc:
