@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -103,6 +103,20 @@ def histogram_modes(volume: Volume, *, max_samples: int = 4_000_000) -> tuple[fl
     peak = int(np.argmax(smooth))
     soft = float(0.5 * (edges[peak] + edges[peak + 1]))
     return air, soft
+
+
+def soft_tissue_mode(hu: np.ndarray, *, low: float, high: float, max_samples: int = 4_000_000) -> float | None:
+    """The highest peak of the smoothed histogram of `hu` (voxels of one region, e.g. the head) between `low` and
+    `high`; None when fewer than 1000 voxels lie there."""
+    values = hu[(hu > low) & (hu < high)]
+    if values.size < 1000:
+        return None
+    values = values[:: max(1, values.size // max_samples)].astype(np.float32)
+    bins = 512
+    hist, edges = np.histogram(values, bins=bins, range=(low, high))
+    smooth = ndimage.gaussian_filter1d(hist.astype(float), sigma=2.0)
+    peak = int(np.argmax(smooth))
+    return float(0.5 * (edges[peak] + edges[peak + 1]))
 
 
 def choose_thresholds(volume: Volume, *, skin_hu: float | None = None, bone_hu: float | None = None) -> Thresholds:
@@ -353,6 +367,47 @@ class Surfaces:
     skull: Mesh
     thresholds: Thresholds
     info: dict[str, Any] = field(default_factory=dict)
+    other_bone: Mesh | None = None  # bone that is not cranium or mandible, when it was told apart
+
+
+def _head_bone_level(volume: Volume, head: np.ndarray, thresholds: Thresholds) -> Thresholds:
+    """The bone level from the soft-tissue mode of the head alone (the body above the neck): the whole scan's
+    histogram also counts couch, holders, masks and the torso's fat, which can outweigh brain and muscle (a
+    planning CT down to the chest: -110 HU against +35 HU in the head)."""
+    air, soft = thresholds.air_mode, thresholds.soft_mode
+    found = soft_tissue_mode(volume.hu[head], low=thresholds.skin, high=air + 1.6 * (soft - air))
+    if found is None or found <= thresholds.skin:
+        return thresholds
+    bone = found + BONE_FRACTION_OF_GAP * (found - air)
+    method = (f"histogram of the head (the body above the neck): soft-tissue mode {found:.0f} + "
+              f"{BONE_FRACTION_OF_GAP} x (soft - air gap {found - air:.0f})")  # fmt: skip
+    return replace(thresholds, bone=bone, soft_mode=found, bone_method=method)
+
+
+def _isolate_body(volume: Volume, thresholds: Thresholds) -> tuple[Volume, Volume, np.ndarray, dict[str, Any]]:
+    """The CT for the skin (air outside the patient's body) and for the bone (also nothing below the neck), and
+    the head's voxels (the body above the neck)."""
+    from .body import below, body_mask, neck_cut
+
+    body, info = body_mask(volume, thresholds.skin)
+    air = np.asarray(min(float(volume.hu.min()), thresholds.skin - 1.0)).astype(volume.hu.dtype)
+    # Only what was left out changes: the voxels just outside the body keep their values, so the skin's iso-level
+    # crossing stays where it was (air there would pull it outwards by up to a voxel).
+    skin_hu = volume.hu.copy()
+    skin_hu[~body & (volume.hu > thresholds.skin)] = air
+    bone_hu = skin_hu
+    cut, info["neck"] = neck_cut(volume, body)
+    head = body
+    if cut is not None:
+        bone_hu = skin_hu.copy()
+        region = below(volume, cut, info["neck"])
+        head = body.copy()
+        head[region] = False
+        spacing = np.asarray(volume.spacing, float)
+        dropped = bone_hu[region] > thresholds.bone
+        info["neck"]["bone_below_ml"] = round(float(dropped.sum()) * float(np.prod(spacing)) / 1000.0, 1)
+        bone_hu[region] = np.minimum(bone_hu[region], air)
+    return replace(volume, hu=skin_hu), replace(volume, hu=bone_hu), head, info
 
 
 def extract_surfaces(
@@ -364,6 +419,7 @@ def extract_surfaces(
     smooth_iterations: int = 0,
     min_piece_fraction: float = DEFAULT_MIN_PIECE_FRACTION,
     remove_foreign_objects: bool = True,
+    isolate_body: bool = True,
     progress: Progress | None = None,
 ) -> Surfaces:
     """Skin (outer surface, one piece) and skull (cranium and mandible, debris dropped) of a head CT.
@@ -383,6 +439,9 @@ def extract_surfaces(
     remove_foreign_objects : bool
         Erase dense non-skull objects touching the skin (wires, pins) before extracting the skin
         (:func:`inpaint_foreign_objects`).
+    isolate_body : bool
+        Leave out what is not the patient — a thermoplastic mask, couch, head holder, bite block — and the bone
+        below the neck when the scan reaches the shoulders (:mod:`facerecon.volume.body`).
 
     Raises
     ------
@@ -405,12 +464,18 @@ def extract_surfaces(
     lap("thresholds")
     info: dict[str, Any] = {}
     results = {}
+    skin_volume = bone_volume = volume
+    if isolate_body:
+        report(0.02, "finding the patient's body (mask, couch, holders left out)")
+        skin_volume, bone_volume, head, info["body"] = _isolate_body(volume, thresholds)
+        if bone_hu is None and thresholds.soft_mode is not None:
+            thresholds = _head_bone_level(volume, head, thresholds)
+        lap("body")
     # Skull first: its dropped dense pieces tell where wires or pins lie on the skin.
-    skin_volume = volume
     for n, (name, level) in enumerate((("skull", thresholds.bone), ("skin", thresholds.skin))):
         base = 0.05 + 0.45 * n
         report(base, f"{name}: isosurface at {level:.0f}")
-        raw = isosurface(skin_volume if name == "skin" else volume, level)
+        raw = isosurface(skin_volume if name == "skin" else bone_volume, level)
         lap(f"{name}_isosurface")
         report(base + 0.1, f"{name}: connected pieces")
         if name == "skin":
@@ -452,7 +517,7 @@ def extract_surfaces(
                 small = [r for r in np.argsort(-counts, kind="stable") if not bulky[r]][:50]
                 dropped = _split_pieces(dense, regions, np.array(small, dtype=np.int64))
             skin_volume, info["foreign_objects"] = inpaint_foreign_objects(
-                volume, dropped, skin_level=thresholds.skin
+                skin_volume, dropped, skin_level=thresholds.skin
             )
             info["foreign_objects"]["detection_level"] = round(float(dense_level), 1)
             lap("foreign_objects")
@@ -463,6 +528,7 @@ def extract_surfaces(
         "smooth_iterations": smooth_iterations,
         "min_piece_fraction": min_piece_fraction,
         "remove_foreign_objects": remove_foreign_objects,
+        "isolate_body": isolate_body,
         "bone_fraction_of_gap": BONE_FRACTION_OF_GAP,
     }
     return Surfaces(results["skin"], results["skull"], thresholds, info)

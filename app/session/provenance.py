@@ -16,7 +16,7 @@ from facerecon import __version__
 from facerecon.volume.files import atomic_write_bytes, readable
 
 _PACKAGES = ("numpy", "scipy", "scikit-image", "pydicom", "vtk", "pyvista", "fast-simplification", "nibabel", "embreex",
-             "numba")
+             "edt", "numba")
 
 
 def sha256_file(path: Path) -> str:

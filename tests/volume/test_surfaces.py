@@ -76,9 +76,12 @@ def test_skin_is_one_piece_without_table_or_debris(phantom):
     surf = extract_surfaces(phantom.volume, target_triangles=60_000)
     skin_info = surf.info["skin"]
     assert skin_info["pieces_kept"] == 1
-    # The raw skin isosurface also holds the table slab (cut open by the field of view, it has more triangles
-    # than the head at this size); it must have been found and dropped.
-    assert skin_info["pieces_found"] >= 2
+    # The CT also holds the table slab (cut open by the field of view, it has more triangles than the head at
+    # this size): the body step finds it lying apart from the body and leaves it out (800-850 ml of the phantom's
+    # slab, within its 10 mm reach of the head); without that step it is a second piece of the isosurface.
+    assert 700 < surf.info["body"]["detached_ml"] < 1000
+    raw = extract_surfaces(phantom.volume, target_triangles=60_000, isolate_body=False)
+    assert raw.info["skin"]["pieces_found"] >= 2 and raw.info["skin"]["pieces_kept"] == 1
     assert sum(p["kept"] for p in skin_info["pieces"]) == 1
     assert len(np.unique(surf.skin.face_regions())) == 1
     # Nothing of the slab survives: every skin vertex is on the ellipsoid.

@@ -1,0 +1,132 @@
+"""The patient's body without what lies on it or under it (a perforated mask, a holder plate, a bite block), and
+the neck cut of a scan that reaches the shoulders, on a phantom planning CT; the real planning CT end to end."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from facerecon.volume.body import body_mask, neck_cut
+from facerecon.volume.surfaces import extract_surfaces
+from tests.phantoms import SOFT_HU, Ellipsoid, head_phantom
+
+MASK_HU, PLATE_HU, BLOCK_HU = -250.0, 100.0, 400.0
+
+
+def _planning_ct():
+    """The head phantom dressed as in radiotherapy: a perforated thermoplastic mask 2 mm thick lying on the face
+    (touching it over the front, 3 mm off elsewhere), a 12 mm holder plate pressed against the back of the head,
+    and a dense bite block sticking 40 mm out of the front."""
+    ph = head_phantom(spacing=(1.2, 1.2, 1.5), direction=np.eye(3), table=False, debris=False)
+    vol = ph.volume
+    kk, jj, ii = np.meshgrid(*(np.arange(n) for n in vol.hu.shape), indexing="ij")
+    pts = vol.index_to_lps(np.stack([ii, jj, kk], -1).reshape(-1, 3).astype(float)).reshape(*vol.hu.shape, 3)
+    hu = vol.hu.astype(float)
+    skin = ph.skin
+    # The mask: a shell around the skin, its centre 3 mm behind the skin's, so it touches the face.
+    mask_in = Ellipsoid(skin.center + np.array([0.0, 3.0, 0.0]), skin.axes + 3.0)
+    mask_out = Ellipsoid(mask_in.center, mask_in.axes + 2.0)
+    holes = (np.sin(pts[..., 0] / 2.0) * np.sin(pts[..., 2] / 2.0)) > 0.6
+    shell = (mask_out.distance(pts) < 0) & (mask_in.distance(pts) > 0) & ~holes & (pts[..., 2] > skin.center[2] - 60)
+    hu = np.where(shell & (hu < MASK_HU), MASK_HU, hu)
+    # The holder: a plate behind the head touching it.
+    back = skin.center[1] + skin.axes[1]
+    plate = (pts[..., 1] > back - 1.0) & (pts[..., 1] < back + 11.0)
+    hu = np.where(plate & (hu < PLATE_HU), PLATE_HU, hu)
+    # The bite block: a 4 x 8 mm bar from the mouth 40 mm out to the front.
+    mouth = skin.center + np.array([0.0, -skin.axes[1], -35.0])
+    bar = (np.abs(pts[..., 0] - mouth[0]) < 4) & (np.abs(pts[..., 2] - mouth[2]) < 2) & \
+          (pts[..., 1] > mouth[1] - 40) & (pts[..., 1] < mouth[1] + 15)  # fmt: skip
+    hu = np.where(bar, BLOCK_HU, hu)
+    return ph, replace(vol, hu=_noisy(hu)), (shell, plate, bar, mask_in)
+
+
+def _noisy(hu: np.ndarray) -> np.ndarray:
+    """With scanner noise: air in a real CT is not one exact value (the histogram's padding rule relies on it)."""
+    return np.round(hu + np.random.default_rng(3).normal(0.0, 10.0, hu.shape)).astype(np.int16)
+
+
+@pytest.fixture(scope="module")
+def planning():
+    return _planning_ct()
+
+
+def test_mask_holder_and_bite_block_are_left_out(planning):
+    ph, vol, (shell, plate, bar, _) = planning
+    body, info = body_mask(vol, -480.0)
+    assert info["mask"]["found"] and info["mask"]["ml"] > 20
+    head = ph.volume.hu > -480
+
+    def kept(part):
+        extra = body & part & ~head
+        return extra.sum() / part.sum(), ph.skin.distance(vol.index_to_lps(np.argwhere(extra)[:, ::-1] * 1.0))
+
+    # Where the plate is pressed into the head (1 mm over a disc ~12 mm across) the two are one solid, so the
+    # plate within the core's reach of the head stays (2 % of it, within 12 mm of the skin); the rest goes.
+    share, depth = kept(plate)
+    assert share < 0.03 and depth.max() < 12.5
+    # Of the bite block only its stub at the lips stays (within 2.5 mm: the ramp of the skin).
+    share, depth = kept(bar)
+    assert share < 0.1 and depth.max() < 2.5
+    # Of the mask what lies on the skin (the front) or in the plate stays, about a tenth.
+    share, _ = kept(shell)
+    assert share < 0.15
+
+
+def test_the_skin_under_a_mask_lies_on_the_skin(planning):
+    """Where the mask stands off the skin, the skin is where it was; where it lies on it (the front), the surface
+    may be up to the mask's thickness out (2 mm, and the ramp), never more; nothing of the bar sticks out."""
+    ph, vol, (_, _, _, mask_in) = planning
+    surf = extract_surfaces(vol, target_triangles=60_000)
+    v = surf.skin.vertices
+    d = ph.skin.distance(v)
+    gap = -mask_in.distance(v)  # how far the mask's inner surface lies out from this point
+    behind = v[:, 1] > ph.skin.center[1] + ph.skin.axes[1] - 15.0  # where the plate is pressed in
+    free = (gap > 3.0) & ~behind
+    assert free.sum() > 0.3 * len(v)
+    assert np.percentile(np.abs(d[free]), 99) < 0.5 * vol.spacing.min() + 0.1  # the phantom's own accuracy
+    assert d[~behind].max() < 2.0 + 2 * vol.spacing.max()  # the mask's thickness and a ramp
+    assert surf.info["body"]["mask"]["found"]
+
+
+def test_no_neck_cut_on_a_head_only_scan(planning):
+    ph, vol, _ = planning
+    body, _ = body_mask(ph.volume, -480.0)
+    cut, info = neck_cut(ph.volume, body)
+    assert cut is None and not info["cut"]
+
+
+def test_a_scan_down_to_the_shoulders_is_cut_below_the_jaw():
+    """Shoulders (a wide block of soft tissue with a clavicle bar) under the head: the bone surface stops above
+    them and below the jaw."""
+    ph = head_phantom(spacing=(2.0, 2.0, 2.0), direction=np.eye(3), table=False, debris=False)
+    vol = ph.volume
+    kk, jj, ii = np.meshgrid(*(np.arange(n) for n in vol.hu.shape), indexing="ij")
+    pts = vol.index_to_lps(np.stack([ii, jj, kk], -1).reshape(-1, 3).astype(float)).reshape(*vol.hu.shape, 3)
+    # Extend the field of view downwards by stacking a neck and shoulders under the head.
+    z0 = pts[..., 2].min()
+    extra_n = 90
+    lower = np.full((extra_n, *vol.hu.shape[1:]), -1000.0)
+    zs = z0 - 2.0 * (extra_n - np.arange(extra_n))
+    x, y = pts[0, ..., 0], pts[0, ..., 1]
+    cx, cy = ph.skin.center[:2]
+    for n, z in enumerate(zs):
+        neck = ((x - cx) / 40) ** 2 + ((y - cy) / 45) ** 2 < 1
+        shoulders = (np.abs(x - cx) < 180) & (np.abs(y - cy) < 110) & (z < z0 - 60)  # cut by the field of view
+        lower[n] = np.where(neck | shoulders, SOFT_HU, -1000.0)
+        if z0 - 100 < z < z0 - 90:
+            lower[n][(np.abs(x - cx) < 150) & (np.abs(y - cy + 30) < 6)] = 1200.0  # a clavicle
+    upper = vol.hu.astype(float)  # the neck goes on up into the head
+    neck_up = (((pts[..., 0] - cx) / 40) ** 2 + ((pts[..., 1] - cy) / 45) ** 2 < 1) & (pts[..., 2] < ph.skin.center[2])
+    upper[neck_up & (upper < SOFT_HU)] = SOFT_HU
+    hu = np.concatenate([lower, upper], axis=0)
+    tall = replace(vol, hu=_noisy(hu), origin=vol.origin - np.array([0.0, 0.0, 2.0 * extra_n]))
+    surf = extract_surfaces(tall, target_triangles=60_000)
+    neck = surf.info["body"]["neck"]
+    assert neck["cut"] and neck["bone_below_ml"] > 10  # the clavicle
+    # The cut: 20 mm above the shoulders, but never nearer the top of the head than 240 mm (z0 - 60 here).
+    assert surf.skull.vertices[:, 2].min() > z0 - 85  # nothing of the clavicle (z0 - 100 .. z0 - 90)
+    jaw_bottom = ph.jaw_outer.center[2] - ph.jaw_outer.axes[2]
+    assert surf.skull.vertices[:, 2].min() < jaw_bottom + 2  # the jaw is whole

@@ -1,0 +1,209 @@
+"""The patient's body in a CT, without what lies on it or under it: a thermoplastic mask, the couch, head
+holders, a bite block, cables.
+
+Planning CTs show the patient in treatment position: a perforated mask (a few hundred HU above air, a couple of mm
+thick) pressed onto the face, the head on a holder on the couch, often a bite block in the mouth. At the skin's
+level all of it is one connected piece with the skin. It is taken apart by thickness, in two scales:
+
+1. **Thin things** — what a ball of radius `thin_mm` (2.5 mm, at least the largest voxel step) cannot fit into —
+   form the mask, the couch's and holders' shells, cables, and the skin's own thin edges (ear rims, nostrils).
+   Thin pieces that reach far (more than `wide_mm`, 120 mm: a mask spans the head, a couch shell the field of
+   view) or are dense (their 90th percentile above `dense_hu`, 200 HU: plastic and metal; skin, fat and cartilage
+   read less) are not the patient; the small soft ones are.
+2. **Thick things** — the body's core, eroded by `core_mm` (10 mm) — is one piece per patient; the couch's
+   plates and rails (thinner than 20 mm) vanish from it. The body is what lies within `core_mm` of the core,
+   together with the pieces of the rest that touch it and are small and soft (nose, ears, lips, fingers).
+
+Where the mask lies on the skin it cannot be told from skin by density; there the surface may lie up to the
+mask's thickness outside the skin (the record says how much of the skin the mask touched).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from .model import Volume
+
+THIN_MM = 2.5
+CORE_MM = 10.0
+WIDE_MM = 120.0
+DENSE_HU = 200.0
+MASK_GAP_MM = 15.0
+MASK_MIN_ML = 20.0  # a head mask 2 mm thick over 300 cm2 is 60 ml
+COARSE_MM = 2.0  # the core is found on a grid about this fine (its scale is 10 mm)
+WORK_MM = 2.0  # the whole body step works on a grid no finer than about this
+
+
+def _edt(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    import edt
+
+    return edt.edt(np.ascontiguousarray(mask), anisotropy=tuple(float(s) for s in spacing), parallel=2)
+
+
+def _extents_mm(labels: np.ndarray, n: int, spacing: np.ndarray) -> np.ndarray:
+    """Largest bounding-box side of each labelled piece, in mm (index 0 unused)."""
+    out = np.zeros(n + 1)
+    for i, sl in enumerate(ndi.find_objects(labels), start=1):
+        if sl is not None:
+            out[i] = max((s.stop - s.start) * q for s, q in zip(sl, spacing, strict=True))
+    return out
+
+
+def _fine(coarse: np.ndarray, step: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """A coarse-grid mask on the full grid (each coarse voxel covering its `step` block)."""
+    out = coarse
+    for axis, s in enumerate(step):
+        if s > 1:
+            out = np.repeat(out, s, axis=axis)
+    out = out[: shape[0], : shape[1], : shape[2]]
+    pad = [(0, n - m) for n, m in zip(shape, out.shape, strict=True)]  # a last partial block: its edge repeated
+    return np.pad(out, pad, mode="edge") if any(p[1] for p in pad) else out
+
+
+def body_mask(volume: Volume, level: float, *, thin_mm: float = THIN_MM, core_mm: float = CORE_MM,
+              wide_mm: float = WIDE_MM, dense_hu: float = DENSE_HU) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+    """Voxels (array shaped like ``volume.hu``) of the patient's body at iso-level `level`, and a summary of what
+    was left out (see the module's notes).
+
+    On grids finer than WORK_MM the body is found on every n-th voxel (n = WORK_MM // step; a 2 mm thick mask is
+    still two samples thick on a 1 mm grid taken every second voxel) and carried back to the full grid; the skin's
+    own voxels are never changed by that (only what lies outside the body is)."""
+    spacing = np.asarray(volume.spacing, float)[::-1]
+    step = np.maximum(1, np.floor(WORK_MM / spacing + 1e-6)).astype(int)
+    if (step == 1).all():
+        return _body_mask(volume, level, thin_mm, core_mm, wide_mm, dense_hu)
+    sub = replace(volume, hu=volume.hu[:: step[0], :: step[1], :: step[2]],
+                  spacing=np.asarray(volume.spacing, float) * step[::-1])  # fmt: skip
+    coarse, info = _body_mask(sub, level, thin_mm, core_mm, wide_mm, dense_hu)
+    info["grid_step_voxels"] = step[::-1].tolist()
+    # Grown by one coarse voxel before it is carried back: a fine voxel of the skin whose coarse sample fell just
+    # outside must stay (else the skin would shrink by up to a coarse voxel, and every distance to it with it).
+    grown = ndi.maximum_filter(coarse.view(np.uint8), size=3).view(bool)
+    return _fine(grown, step, volume.hu.shape) & (volume.hu > level), info
+
+
+def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wide_mm: float,
+               dense_hu: float) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+    t0 = time.perf_counter()
+    hu = volume.hu
+    spacing = np.asarray(volume.spacing, float)[::-1]  # array axes (k, j, i)
+    inside = hu > level
+    thin_r = max(thin_mm, float(spacing.max()))
+    core = _edt(inside, spacing) > thin_r
+    # Back out to the surface by the same radius (a box of that half-size, separable and quick: its corners reach
+    # a little further, so a thin piece within about 1.7 radii of a thick one counts as thick).
+    half = np.floor(thin_r / spacing + 1e-6).astype(int)
+    thick = ndi.maximum_filter(core.view(np.uint8), size=tuple(2 * half + 1)).view(bool) & inside
+    thin = inside & ~thick
+    labels, n = ndi.label(thin, structure=np.ones((3, 3, 3), bool))
+    wide = _extents_mm(labels, n, spacing) > wide_mm
+    # Dense: more than a tenth of the piece above `dense_hu` (its 90th percentile is).
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    dense = np.bincount(labels[hu > dense_hu], minlength=n + 1) > 0.1 * sizes
+    equipment = (wide | dense)
+    equipment[0] = False
+    kept = inside & ~equipment[labels]
+    # The core, on a coarser grid: one piece per patient.
+    step = np.maximum(1, np.floor(COARSE_MM / spacing)).astype(int)
+    coarse = kept[:: step[0], :: step[1], :: step[2]]
+    cspacing = spacing * step
+    deep = _edt(coarse, cspacing) > core_mm
+    clabels, cn = ndi.label(deep)
+    if cn == 0:
+        return kept, {"found": False, "reason": f"nothing {2 * core_mm:g} mm thick at {level:.0f} HU",
+                      "seconds": round(time.perf_counter() - t0, 2)}  # fmt: skip
+    csizes = np.bincount(clabels.ravel())
+    csizes[0] = 0
+    from_core = _edt(clabels != int(np.argmax(csizes)), cspacing)
+    reach = core_mm + float(cspacing.max())  # the body: within the core's depth of it (one coarse voxel's slack)
+    near, around = _fine(from_core <= reach, step, hu.shape), _fine(from_core <= reach + 2 * cspacing.max(), step,
+                                                                    hu.shape)  # fmt: skip
+    body = kept & near
+    rest = kept & ~near
+    rlabels, rn = ndi.label(rest, structure=np.ones((3, 3, 3), bool))
+    touching = np.zeros(rn + 1, bool)
+    touching[np.bincount(rlabels[around & rest], minlength=rn + 1) > 0] = True  # pieces reaching the body's rim
+    small = _extents_mm(rlabels, rn, spacing) <= wide_mm
+    attach = touching & small
+    attach[0] = False
+    body |= attach[rlabels]
+    vox = float(np.prod(spacing)) / 1000.0  # ml per voxel
+    # A mask: wide thin pieces lying on the body (most of them within MASK_GAP_MM of its surface); couch and
+    # holder shells lie further off.
+    on_body = _fine(from_core <= core_mm + MASK_GAP_MM, step, hu.shape)
+    mask_like = wide & ~dense & (np.bincount(labels[on_body], minlength=n + 1) > 0.5 * sizes)
+    mask_like[0] = False
+    info = {
+        "found": True,
+        "level_hu": round(float(level), 1),
+        "thin_mm": thin_r,
+        "core_mm": core_mm,
+        "mask": {"found": bool(sizes[mask_like].sum() * vox > MASK_MIN_ML), "pieces": int(mask_like.sum()),
+                 "ml": round(float(sizes[mask_like].sum()) * vox, 1),
+                 "on_skin": "left: where the mask lies on the skin the surface may be up to its thickness out"},
+        "other_wide_thin_pieces": int((wide & ~mask_like)[1:].sum()),
+        "other_wide_thin_ml": round(float(sizes[1:][(wide & ~mask_like)[1:]].sum()) * vox, 1),
+        "dense_thin_pieces": int(dense[1:].sum()),
+        "dense_thin_ml": round(float(sizes[dense].sum()) * vox, 1),
+        "detached_ml": round(float(np.bincount(rlabels.ravel(), minlength=rn + 1)[1:][~attach[1:]].sum()) * vox, 1),
+        "body_ml": round(float(body.sum()) * vox, 1),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+    return body, info
+
+
+SHOULDER_RATIO = 1.6  # a slice this much wider than the head is below the neck (shoulders)
+ABOVE_SHOULDERS_MM = 20.0
+HEAD_HEIGHT_MM = 240.0  # vertex to menton is 200-260 mm in adults: no cut nearer the top than this
+
+
+def neck_cut(volume: Volume, body: np.ndarray) -> tuple[int | None, dict[str, Any]]:
+    """The first slice index (along the array axis nearest the patient's head-foot axis) that lies below the neck,
+    or None when the scan does not reach the shoulders: the body's cross-section, from the top of the head down,
+    grows to the head's largest, narrows at the neck and widens at the shoulders (more than `SHOULDER_RATIO` times
+    the head's); the cut lies `ABOVE_SHOULDERS_MM` above that level, which is below the mandible on an adult (the
+    shoulders lie at C7-T1, the mandible's lowest point at C2-C3, 60-100 mm higher), and never nearer the top of
+    the head than `HEAD_HEIGHT_MM`."""
+    axis = int(np.argmax(np.abs(volume.direction[2])))  # index axis (i, j, k) nearest patient S
+    cos = float(volume.direction[2, axis])
+    if abs(cos) < 0.7:
+        return None, {"cut": False, "reason": "no index axis within 45 degrees of the head-foot axis"}
+    arr_axis = 2 - axis  # hu is indexed (k, j, i)
+    spacing = float(volume.spacing[axis])
+    others = [float(volume.spacing[a]) for a in range(3) if a != axis]
+    area = body.sum(axis=tuple(a for a in range(3) if a != arr_axis)) * others[0] * others[1] / 100.0  # cm2
+    order = np.arange(len(area)) if cos < 0 else np.arange(len(area))[::-1]  # from the top of the head down
+    width = max(1, int(round(10.0 / spacing)))
+    smooth = np.convolve(area, np.ones(width) / width, mode="same")[order]
+    present = np.flatnonzero(smooth > 20.0)
+    if present.size == 0:
+        return None, {"cut": False, "reason": "no body cross-section over 20 cm2"}
+    top, head_len = int(present[0]), int(round(150.0 / spacing))  # the head: its first 150 mm from the top
+    head_max = float(smooth[top : top + head_len].max())
+    wider = np.flatnonzero(smooth[top + head_len :] > SHOULDER_RATIO * head_max)
+    if wider.size:
+        n = top + head_len + int(wider[0])
+        # Never higher than HEAD_HEIGHT_MM below the top: with the head bent forward (or a short neck) the body
+        # widens at the level of the jaw, and the cut would take the chin.
+        level = max(n - int(round(ABOVE_SHOULDERS_MM / spacing)), top + int(round(HEAD_HEIGHT_MM / spacing)))
+        if level >= len(smooth):
+            return None, {"cut": False, "reason": f"the body widens within {HEAD_HEIGHT_MM:g} mm of the top of the "
+                                                  "head and the scan ends before that depth"}  # fmt: skip
+        cut = int(order[level])
+        return cut, {"cut": True, "head_cross_section_cm2": round(head_max, 1),
+                     "shoulder_cross_section_cm2": round(float(smooth[n]), 1), "cut_index": cut,
+                     "cut_axis": "ijk"[axis], "cut_mm_below_top": round(float((level - top) * spacing), 1)}  # fmt: skip
+    return None, {"cut": False, "reason": "the body does not widen into shoulders"}
+
+
+def below(volume: Volume, cut: int, info: dict[str, Any]) -> tuple[slice, ...]:
+    """The array region below a :func:`neck_cut` (towards the feet)."""
+    axis = "ijk".index(info["cut_axis"])
+    arr_axis = 2 - axis
+    towards_feet = slice(0, cut) if volume.direction[2, axis] > 0 else slice(cut + 1, None)
+    return tuple(towards_feet if a == arr_axis else slice(None) for a in range(3))
