@@ -47,7 +47,7 @@ def extract(case: Case, out: Path, *, preview: bool = True, progress: Progress |
 def _write_extract(case: Case, out: Path, preview: bool, mon: Progress, t0: float,
                    timings: dict[str, float]) -> dict[str, Any]:  # fmt: skip
     t = time.perf_counter()
-    records.write_surfaces(case, out)
+    meshes = records.write_surfaces(case, out)
     timings["write_meshes"] = time.perf_counter() - t
     pictures = {}
     if preview:
@@ -66,7 +66,7 @@ def _write_extract(case: Case, out: Path, preview: bool, mon: Progress, t0: floa
     step = case.timings.get("extract", {})
     timings = {"load": step.get("load", 0.0), "surfaces": step.get("surfaces", 0.0), **timings,
                "total": time.perf_counter() - t0}  # fmt: skip
-    record = records.extract_record(case, {**records.EXTRACT_OUTPUTS, **pictures}, timings)
+    record = records.extract_record(case, {**meshes, **pictures}, timings)
     records.write_json(out / "extract.json", records.sealed(record, out))
     return record
 

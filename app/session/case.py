@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from facerecon.fitting.autolandmarks import LOW_CONFIDENCE, Detection, FieldOfView
+from facerecon.fitting.autolandmarks import LOW_CONFIDENCE, Detection, FieldOfView, Registration
 from facerecon.fitting.evaluate import Evaluation
 from facerecon.fitting.hints import GUIDE_POINTS, GuideError, Guides, HintOptions
 from facerecon.fitting.landmarks import LandmarkError, LandmarkSet, load_catalogue, skull_landmark_ids
@@ -156,6 +156,7 @@ class Case:
         self.fit_choice = fit
         self.volume: Volume | None = None
         self.surfaces: Surfaces | None = None
+        self.skull_registration: tuple[Mesh, Registration] | None = None  # (skull it was made on, registration)
         self.field_of_view: FieldOfView | None = None
         self.axes_known: bool = True
         self.landmarks: dict[str, Landmark] = {n: Landmark(n) for n in skull_landmark_ids()}

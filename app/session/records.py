@@ -29,6 +29,7 @@ EXTRACT_OUTPUTS = {
     "skin.ply": "outer skin, binary PLY, vertices in the CT's LPS mm, outward normals",
     "skull.ply": "cranium and mandible, binary PLY, LPS mm, outward normals",
 }
+OTHER_BONE = {"other_bone.ply": "the other bone above the neck (cervical spine, hyoid), binary PLY, LPS mm"}
 LANDMARK_OUTPUTS = {
     "skull_landmarks.mrk.json": "the 38 catalogue skull landmarks, 3D Slicer markups, LPS mm; undefined where the "
                                 "anatomy is not in the scan; description = reason and confidence",
@@ -41,7 +42,7 @@ EVALUATE_FILES = ("error_map.ply", "distances.csv", "metrics.json", "report.html
 # of its results. A run replaces its own files and those of the later commands made in the same folder (they were
 # made from what it replaces); the files of the earlier commands stay.
 RESULT_SETS = (
-    ("extract.json", (*EXTRACT_OUTPUTS, "preview.png", "extract.json")),
+    ("extract.json", (*EXTRACT_OUTPUTS, *OTHER_BONE, "preview.png", "extract.json")),
     ("landmarks.json", (*LANDMARK_OUTPUTS, "landmarks.png")),
     ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", "reconstruction.ply", "reconstruction.obj",
                              "skin_targets.mrk.json", "preview.png", "reconstruction.json")),
@@ -100,6 +101,7 @@ def extract_record(case: Case, outputs: dict[str, str], timings: dict[str, float
         "skin": surfaces.info["skin"],
         "skull": surfaces.info["skull"],
         "foreign_objects": surfaces.info.get("foreign_objects"),
+        "body": surfaces.info.get("body"),
         "outputs": outputs,
         "timings_s": {**_rounded(timings), **surfaces.info["timings_s"]},
         "environment": environment(),
@@ -116,6 +118,9 @@ def write_surfaces(case: Case, out: Path) -> dict[str, str]:
     comment = mesh_comments(case, "extract")
     write_ply(s.skin, out / "skin.ply", comments=comment + [f"skin iso-level {s.thresholds.skin:.1f}"])
     write_ply(s.skull, out / "skull.ply", comments=comment + [f"bone iso-level {s.thresholds.bone:.1f}"])
+    if s.other_bone is not None and s.other_bone.n_triangles:
+        write_ply(s.other_bone, out / "other_bone.ply", comments=comment + ["bone that is not cranium or mandible"])
+        return {**EXTRACT_OUTPUTS, **OTHER_BONE}
     return dict(EXTRACT_OUTPUTS)
 
 
@@ -273,6 +278,7 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
         "hints": result.hints,
         "skin_targets": result.skin_targets.as_dict(),
         "skin_skull": result.stages,
+        "folds": result.folds,
         "versus_true_skin": case.versus_true_skin,
         "notes": result.notes,
         "outputs": outputs,

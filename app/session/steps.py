@@ -14,11 +14,12 @@ them repeats the chain.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from facerecon.fitting.autolandmarks import Detection, DetectOptions, FieldOfView, detect_landmarks
+from facerecon.fitting.autolandmarks import Detection, DetectOptions, FieldOfView, LandmarkError, detect_landmarks
 from facerecon.fitting.evaluate import evaluate as evaluate_surfaces
 from facerecon.fitting.evaluate import summary, true_depths
 from facerecon.fitting.geometry import ClosestPoint
@@ -26,6 +27,7 @@ from facerecon.fitting.hints import Guides
 from facerecon.fitting.reconstruct import Reconstruction, ReconstructionError, reconstruct
 from facerecon.fitting.reconstruct import refit as refit_core
 from facerecon.fitting.skull_atlas import load_atlas
+from facerecon.fitting.skull_parts import isolate_skull
 from facerecon.volume.errors import FaceReconError
 from facerecon.volume.io import load_volume
 from facerecon.volume.model import Volume
@@ -75,9 +77,27 @@ def extract(case: Case, *, progress: Progress | None = None, cancel: CancelToken
     surfaces = extract_surfaces(volume, skin_hu=c.skin_hu, bone_hu=c.bone_hu, target_triangles=c.target_triangles,
                                 smooth_iterations=c.smooth_iterations, min_piece_fraction=c.min_piece_fraction,
                                 progress=scaled(mon, 0.3, 1.0))  # fmt: skip
+    t_iso = time.perf_counter()
+    surfaces = _skull_proper(case, surfaces, progress=scaled(mon, 0.9, 1.0))
     case.surfaces = surfaces
     case.mark_made("surfaces")
-    _timed(case, "extract", t0, load=t - t0, surfaces=time.perf_counter() - t)
+    _timed(case, "extract", t0, load=t - t0, surfaces=time.perf_counter() - t, skull_proper=time.perf_counter() - t_iso)
+    return surfaces
+
+
+def _skull_proper(case: Case, surfaces: Surfaces, *, progress: Progress | None = None) -> Surfaces:
+    """`surfaces` with the skull made cranium and mandible only (:func:`isolate_skull`); the other bone is kept in
+    ``surfaces.other_bone`` and the registration for :func:`detect`."""
+    try:
+        skull, other, reg, info = isolate_skull(surfaces.skull, load_atlas(), axes_known=case.axes_known,
+                                                progress=progress)  # fmt: skip
+    except LandmarkError as exc:
+        surfaces.info["skull"]["isolation"] = {"skipped": str(exc)}
+        return surfaces
+    surfaces = replace(surfaces, skull=skull, other_bone=other, info=dict(surfaces.info))
+    surfaces.info["skull"] = {**surfaces.info["skull"], "isolation": info, "triangles": skull.n_triangles,
+                              "vertices": len(skull.vertices), "area_mm2": round(skull.area(), 1)}  # fmt: skip
+    case.skull_registration = (skull, reg)
     return surfaces
 
 
@@ -97,8 +117,10 @@ def detect(case: Case, *, progress: Progress | None = None, cancel: CancelToken 
         load(case)  # the field of view (a no-op when extract read the CT)
         start = 0.6
     t = time.perf_counter()
+    made_for, reg = getattr(case, "skull_registration", None) or (None, None)
     det = detect_landmarks(case.surfaces.skull, field_of_view=case.field_of_view, atlas=load_atlas(),
                            options=DetectOptions(axes_known=case.axes_known),
+                           registration=reg if made_for is case.surfaces.skull else None,
                            progress=scaled(mon, start, 1.0))  # fmt: skip
     mon(1.0, "landmarks placed")
     lm = det.landmarks

@@ -214,9 +214,10 @@ def test_damaged_case_folders_are_one_line(tmp_path):
         load_case(tmp_path)
 
 
-def test_a_cancel_during_landmark_detection_stops_within_a_second_and_writes_nothing(tmp_path):
+def test_a_cancel_during_the_skull_registration_stops_within_a_second_and_writes_nothing(tmp_path):
+    """The reference skull is registered while the skull is told from the other bone (the landmarks reuse it):
+    a cancel there stops the `landmarks` job, and the case keeps neither surfaces nor landmarks."""
     case = Case.open(SAMPLE / "vhf_head_1mm.mha")
-    steps.extract(case)
     token = CancelToken()
     seen: list[str] = []
     registering = threading.Event()
@@ -247,3 +248,4 @@ def test_a_cancel_during_landmark_detection_stops_within_a_second_and_writes_not
     assert outcome["end"] - asked < 1.0
     assert not (tmp_path / "lm").exists() or not any((tmp_path / "lm").iterdir())
     assert case.detection is None and all(lm.status == "pending" for lm in case.landmarks.values())
+    assert case.surfaces is None
