@@ -95,6 +95,8 @@ class Reconstruction:
     # The pairs before the hints (landmarks and extra landmarks) and what the hints need, so a moved landmark or
     # guide re-runs only the hints and the last warp (:func:`refit`).
     hint_base: HintBase | None = None
+    # Triangles the interpolating warp turned over, and how the fit was kept smooth (:func:`unfold`).
+    folds: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -342,8 +344,8 @@ def reconstruct(
     # Hints (paper §4.3), then the refining warp.
     t = time.perf_counter()
     hint_base = HintBase(list(pair_names), src, dst, skin_only, p_skin_only, dict(zip(ids, s, strict=True)), frame)
-    src, dst, pair_names, warp, skin, hint_report, skin_targets = _hints_and_targets(hint_base, base, guides,
-                                                                                    options.hints, warp, skin)
+    src, dst, pair_names, warp, skin, hint_report, skin_targets, folds = _hints_and_targets(
+        hint_base, base, guides, options.hints, warp, skin)
     if options.hints is not None and guides is not None:
         stages.append({"stage": "hints", "pairs": len(pair_names),
                        **skin_skull_check(ctx, skin, clearance_mm=options.clearance_mm, region=template.region,
@@ -360,11 +362,11 @@ def reconstruct(
                                 "superior": frame.superior.round(5).tolist()}  # fmt: skip
     return Reconstruction(skin, landmarks.subset(ids), skin_targets, depths, extra_info, hint_report, stages, notes,
                           {k: round(v, 4) for k, v in timings.items()}, list(pair_names), src, dst, base, rays,
-                          first_skin, hint_base)  # fmt: skip
+                          first_skin, hint_base, folds)  # fmt: skip
 
 
 def _hints_and_targets(hb: HintBase, base: Mesh, guides: Guides | None, hints: HintOptions | None,
-                       warp: ThinPlateWarp, skin: Mesh):  # fmt: skip
+                       warp: ThinPlateWarp, skin: Mesh, folds_from: dict[str, Any] | None = None):  # fmt: skip
     """The hints on the pairs of `hb` and the last warp; `warp`/`skin` are the pre-hint warp and its skin (kept
     when no hint moves anything). Returns the final pairs, warp, skin, the hint report and the skin targets."""
     src, dst, pair_names = hb.source, hb.target, list(hb.pair_names)
@@ -385,6 +387,7 @@ def _hints_and_targets(hb: HintBase, base: Mesh, guides: Guides | None, hints: H
         if moved:
             warp = ThinPlateWarp(src, dst, names=pair_names)
             skin = Mesh(warp(base.vertices), base.faces)
+    warp, skin, folds = unfold(base, src, dst, pair_names, warp, skin, reuse=folds_from)
     final_targets = dict(zip(pair_names, dst, strict=True))
     skin_names = [n for n in pair_names if not n.startswith("x_")]
     missing = [n for n in hb.skin_only if n not in final_targets]
@@ -396,7 +399,68 @@ def _hints_and_targets(hb: HintBase, base: Mesh, guides: Guides | None, hints: H
                                ["defined"] * len(skin_names),
                                ["target" if n in pair_names else "warped template landmark (unconstrained)"
                                 for n in skin_names])  # fmt: skip
-    return src, dst, pair_names, warp, skin, hint_report, skin_targets
+    return src, dst, pair_names, warp, skin, hint_report, skin_targets, folds
+
+
+FOLD_DEG = 60.0  # a triangle turned further than this against the template is a fold
+LET_GO = (1, 2, 3, 4, 6, 8, 12, 16)  # how many of the pairs nearest the folds are approximated, in turn
+SMOOTHING_MM = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
+NOT_HONOURED_MM = 1.0
+
+
+def folded(before: Mesh, after: Mesh, limit_deg: float = FOLD_DEG) -> np.ndarray:
+    """Per triangle: turned by more than `limit_deg` from `before` (same topology) to `after`."""
+    cos = np.sum(before.face_normals() * after.face_normals(), axis=1)
+    return cos < np.cos(np.radians(limit_deg))
+
+
+def unfold(base: Mesh, src: np.ndarray, dst: np.ndarray, names: list[str], warp: ThinPlateWarp, skin: Mesh,
+           *, reuse: dict[str, Any] | None = None) -> tuple[ThinPlateWarp, Mesh, dict[str, Any]]:  # fmt: skip
+    """The warp without folds. Where targets disagree with each other (two close template points sent far apart,
+    a misplaced landmark) the interpolating warp turns triangles over; then the pairs near the folds are
+    approximated instead of interpolated, with a growing smoothing (Wahba's λ, per pair), the nearest first,
+    until no triangle of `base` is turned more than FOLD_DEG (else the warp with the fewest folds is kept).
+    Returns the warp, its skin and a report naming the pairs it moved off their targets by more than
+    NOT_HONOURED_MM.
+
+    `reuse` (the report of an earlier fit, for a live refit after one edit) applies that fit's smoothing to the
+    same pairs and only counts the folds, without the search (tens of warps)."""
+    if reuse and reuse.get("approximated"):
+        lam = np.where(np.isin(names, reuse["approximated"]), reuse["smoothing_mm"], 0.0)
+        warp = ThinPlateWarp(src, dst, names=names, smoothing=lam)
+        skin = Mesh(warp(base.vertices), base.faces)
+        off = np.linalg.norm(warp(src) - dst, axis=1)
+        return warp, skin, {**reuse, "triangles": int(folded(base, skin).sum()), "reused": True,
+                            "not_honoured": {n: round(float(o), 2) for n, o in zip(names, off, strict=True)
+                                             if o > NOT_HONOURED_MM}}  # fmt: skip
+    bad = folded(base, skin)
+    report: dict[str, Any] = {"limit_deg": FOLD_DEG, "interpolating": int(bad.sum()), "triangles": int(bad.sum()),
+                              "smoothing_mm": 0.0, "approximated": [], "not_honoured": {}}  # fmt: skip
+    if not bad.any() or reuse is not None:
+        return warp, skin, report
+    # The fewest pairs let go the least: the pairs nearest the folds first (one, two, ... of them), each with a
+    # growing smoothing; the first fold-free warp wins (letting one pair go can fold another place, so every
+    # trial is checked), else the one with the fewest folds.
+    nearest = np.argsort(cKDTree(base.vertices[base.faces[bad]].mean(axis=1)).query(src)[0], kind="stable")
+    best = (int(bad.sum()), warp, skin, 0.0, [])
+    for k in LET_GO:
+        chosen = nearest[:k]
+        for lam in SMOOTHING_MM:
+            trial = ThinPlateWarp(src, dst, names=names, smoothing=np.where(np.isin(np.arange(len(src)), chosen),
+                                                                             lam, 0.0))  # fmt: skip
+            trial_skin = Mesh(trial(base.vertices), base.faces)
+            left = int(folded(base, trial_skin).sum())
+            if left < best[0]:
+                best = (left, trial, trial_skin, lam, [names[i] for i in chosen])
+            if left == 0:
+                break
+        if best[0] == 0:
+            break
+    bad_left, warp, skin, report["smoothing_mm"], report["approximated"] = best
+    report["triangles"] = bad_left
+    off = np.linalg.norm(warp(src) - dst, axis=1)
+    report["not_honoured"] = {n: round(float(o), 2) for n, o in zip(names, off, strict=True) if o > NOT_HONOURED_MM}
+    return warp, skin, report
 
 
 def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions = ReconstructOptions(),
@@ -435,11 +499,11 @@ def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions
     hb = HintBase(list(hb.pair_names), hb.source, target, hb.skin_only, hb.skin_only_source, skull_points, hb.frame)
     warp = ThinPlateWarp(hb.source, hb.target, names=hb.pair_names)
     skin = Mesh(warp(result.aligned_template.vertices), result.aligned_template.faces)
-    src, dst, names, warp, skin, hint_report, skin_targets = _hints_and_targets(hb, result.aligned_template, guides,
-                                                                               options.hints, warp, skin)
+    src, dst, names, warp, skin, hint_report, skin_targets, folds = _hints_and_targets(
+        hb, result.aligned_template, guides, options.hints, warp, skin, folds_from=result.folds)
     what = f"skull landmark {landmark} moved" if landmark is not None else "guides changed"
-    note = (f"refitted after: {what} (hints and last warp redone; similarity, extra landmarks and the skin-skull "
-            "figures are those of the last full fit)")  # fmt: skip
+    note = (f"refitted after: {what} (hints and last warp redone; similarity, extra landmarks, the pairs let go "
+            "against folds and the skin-skull figures are those of the last full fit)")  # fmt: skip
     return dataclasses.replace(result, mesh=skin, skull_landmarks=skull_landmarks, skin_targets=skin_targets,
                                depths=depths, hints=hint_report, notes=[*result.notes, note], pair_names=names,
-                               pairs_source=src, pairs_target=dst, hint_base=hb)  # fmt: skip
+                               pairs_source=src, pairs_target=dst, hint_base=hb, folds=folds)  # fmt: skip

@@ -9,6 +9,7 @@ Kähler K, Haber J, Seidel H-P. Reanimating the dead: reconstruction of expressi
 ACM Trans Graph 22(3):554-561, 2003. doi:10.1145/882262.882307
 Bookstein FL. Principal warps: thin-plate splines and the decomposition of deformations. IEEE TPAMI 11(6), 1989.
 doi:10.1109/34.24792
+Wahba G. Spline models for observational data. SIAM, 1990 (smoothing splines: the λI term). doi:10.1137/1.9781611970128
 Umeyama S. Least-squares estimation of transformation parameters between two point patterns. IEEE TPAMI 13(4),
 1991. doi:10.1109/34.88573
 """
@@ -53,7 +54,8 @@ def _check_pairs(source: np.ndarray, target: np.ndarray, names: list[str] | None
 
 
 class ThinPlateWarp:
-    """The interpolating RBF warp taking `source` landmarks exactly onto `target` landmarks.
+    """The interpolating RBF warp taking `source` landmarks exactly onto `target` landmarks (or, with
+    `smoothing`, near them: a pair with smoothing λ > 0 is approximated, the more loosely the larger λ).
 
     Parameters
     ----------
@@ -61,6 +63,8 @@ class ThinPlateWarp:
         Corresponding points in mm (N ≥ 4, not coplanar, no two source points coincident).
     names : list of str, optional
         Landmark names, used in error messages.
+    smoothing : float or (N,) ndarray, optional
+        Added to the kernel matrix's diagonal (mm): 0 interpolates a pair, more lets it go.
 
     Raises
     ------
@@ -68,7 +72,8 @@ class ThinPlateWarp:
         For degenerate landmark configurations.
     """
 
-    def __init__(self, source: np.ndarray, target: np.ndarray, *, names: list[str] | None = None):
+    def __init__(self, source: np.ndarray, target: np.ndarray, *, names: list[str] | None = None,
+                 smoothing: np.ndarray | None = None):  # fmt: skip
         self.source, self.target = _check_pairs(source, target, names)
         # Work about the landmarks' centroid: CT coordinates run to ~2000 mm, which costs digits in the solve.
         self.centre = self.source.mean(0)
@@ -76,6 +81,8 @@ class ThinPlateWarp:
         n = len(src)
         a = np.zeros((n + 4, n + 4))
         a[:n, :n] = cdist(src, src)
+        if smoothing is not None:  # per pair (mm): that pair is approximated, not interpolated (Wahba 1990)
+            a[np.diag_indices(n)] += np.broadcast_to(np.asarray(smoothing, float), (n,))
         a[:n, n] = 1.0
         a[:n, n + 1 :] = src
         a[n, :n] = 1.0
@@ -89,7 +96,8 @@ class ThinPlateWarp:
         self.linear = sol[n + 1 :].T  # R, (3, 3): f(p) includes R @ p
         self.translation = sol[n] - self.linear @ self.centre  # t in the original frame
         residual = np.abs(self(self.source) - self.target).max()
-        if not np.isfinite(residual) or residual > 1e-6 * max(1.0, float(np.abs(self.target).max())):
+        exact = smoothing is None or not np.any(smoothing)
+        if not np.isfinite(residual) or (exact and residual > 1e-6 * max(1.0, float(np.abs(self.target).max()))):
             raise WarpError(f"the RBF system is ill-conditioned (residual {residual:.2e} mm at the landmarks)")
 
     def __call__(self, points: np.ndarray, *, chunk: int = 20000) -> np.ndarray:

@@ -129,7 +129,7 @@ def case_files(case: Case) -> dict[str, tuple[bytes, str]]:
         files["reconstruction.json"] = _json_bytes({
             "skull_landmarks": _points(r.skull_landmarks), "skin_targets": _points(r.skin_targets),
             "depths": r.depths, "extra_landmarks": r.extra, "hints": r.hints, "skin_skull": r.stages,
-            "notes": r.notes, "timings_s": r.timings, "versus_true_skin": case.versus_true_skin,
+            "notes": r.notes, "timings_s": r.timings, "versus_true_skin": case.versus_true_skin, "folds": r.folds,
         })  # fmt: skip
     c = case.comparison
     if c is not None:
@@ -361,6 +361,7 @@ def _reconstruction(folder: Path) -> tuple[Reconstruction, dict | None]:
         _landmark_set(rec["skin_targets"], st["skin_target_points"]), rec["depths"], rec["extra_landmarks"],
         rec["hints"], rec["skin_skull"], rec["notes"], rec["timings_s"], [str(x) for x in st["pair_names"]],
         st["pairs_source"], st["pairs_target"], Mesh(st["aligned_template"], mesh.faces), {}, None, hb,
+        rec.get("folds", {}),
     )
     return result, rec.get("versus_true_skin")
 

@@ -211,6 +211,7 @@ def test_a_step_runs_off_the_gui_thread_and_cancel_stops_it(window, qtbot):
     timer.start(10)
     messages: list[str] = []
     ctl.progress.connect(lambda f, m: messages.append(m))
+    ctl.case.skull_registration = None  # register the reference skull again: the step then takes seconds
     ctl.detect()
     assert window.cancel.isEnabled()
     qtbot.waitUntil(lambda: any("ICP" in m or "non-rigid" in m for m in messages), timeout=30_000)
