@@ -8,6 +8,7 @@ counts positive), so both directions read alike.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,32 +53,54 @@ class FaceBounds:
     chin_half_width: float
     occlusal: float  # occlusal line height
 
+    estimated: tuple[str, ...] = ()  # bounds taken from neighbouring landmarks (their own are undefined)
+
     @classmethod
     def from_landmarks(cls, lm: LandmarkSet, frame: HeadFrame) -> FaceBounds:
-        def need(names: list[str], axis: int, what: str) -> float:
-            v = _mean(lm, frame, names, axis)
-            if v is None:
-                raise EvaluationError(f"the face region needs {what} ({' or '.join(names)}), which the skull landmarks "
-                                      "leave undefined (is that part of the skull missing from the scan?); "
-                                      "the reconstruction cannot be compared with the true skin")
-            return v
+        """The bounds from the landmarks that define them; where those are undefined (a field of view that cuts
+        the vault, an open mouth with a bite block), from neighbouring landmarks by typical adult proportions
+        (named in `estimated`). Only when a whole part of the face is missing is it an error."""
+        estimated: list[str] = []
+
+        def at(names: list[str], axis: int) -> float | None:
+            return _mean(lm, frame, names, axis)
+
+        def need(what: str, axis: int, own: list[str], *fallbacks: tuple[list[str], float, str]) -> float:
+            v = at(own, axis)
+            if v is not None:
+                return v
+            for names, offset, how in fallbacks:
+                v = at(names, axis)
+                if v is not None:
+                    estimated.append(f"{what}: {how}")
+                    return v + offset
+            raise EvaluationError(f"the face region needs {what} ({' or '.join(own)}), which the skull landmarks "
+                                  "leave undefined, as they do its neighbours (is that part of the skull missing "
+                                  "from the scan?); the reconstruction cannot be compared with the true skin")
 
         half = lambda a, b: abs(frame.coords(lm[a][None])[0, 0] - frame.coords(lm[b][None])[0, 0]) / 2  # noqa: E731
         en = half("en_L", "en_R") if "en_L" in lm and "en_R" in lm else 10.0
         go = half("go_L", "go_R") if "go_L" in lm and "go_R" in lm else 45.0
-        return cls(
-            top=need(["tr"], 2, "supraglabella"),
-            bottom=need(["me"], 2, "menton") - 10.0,
-            back=need(["sg_L", "sg_R"], 1, "the supraglenoid points") + 5.0,
-            brow=need(["sci_L", "sci_R", "g"], 2, "the supraorbital points"),
-            orbit_floor=need(["or_L", "or_R"], 2, "the suborbital points"),
-            nose_bottom=need(["a"], 2, "mid-philtrum"),
-            lip_bottom=need(["b", "id"], 2, "the chin-lip fold"),
+        # Offsets: typical adult heights in the head frame (nasion at 0): supraglabella ~18 mm above glabella,
+        # mid-philtrum ~10 mm above prosthion and ~25 mm below orbitale, the chin-lip fold ~12 mm above pogonion,
+        # menton ~10 mm below it.
+        bounds = cls(
+            top=need("supraglabella", 2, ["tr"], (["g"], 18.0, "glabella + 18 mm"),
+                     (["sci_L", "sci_R"], 25.0, "supraorbital points + 25 mm")),
+            bottom=need("menton", 2, ["me"], (["pog"], -10.0, "pogonion - 10 mm")) - 10.0,
+            back=need("the supraglenoid points", 1, ["sg_L", "sg_R"], (["zy_L", "zy_R"], 15.0, "zygions + 15 mm"))
+            + 5.0,
+            brow=need("the supraorbital points", 2, ["sci_L", "sci_R", "g"]),
+            orbit_floor=need("the suborbital points", 2, ["or_L", "or_R"]),
+            nose_bottom=need("mid-philtrum", 2, ["a"], (["sd"], 10.0, "prosthion + 10 mm"),
+                             (["or_L", "or_R"], -25.0, "orbitale - 25 mm")),
+            lip_bottom=need("the chin-lip fold", 2, ["b", "id"], (["pog"], 12.0, "pogonion + 12 mm")),
             nose_half_width=en + 8.0,
             mouth_half_width=0.5 * go,
             chin_half_width=0.4 * go,
-            occlusal=need(["ol_L", "ol_R", "id"], 2, "the occlusal line"),
+            occlusal=need("the occlusal line", 2, ["ol_L", "ol_R", "id"], (["sd"], -5.0, "prosthion - 5 mm")),
         )
+        return dataclasses.replace(bounds, estimated=tuple(estimated))
 
     def regions(self, coords: np.ndarray) -> np.ndarray:
         """Region index (into REGIONS) per (N, 3) head coordinate; -1 outside the face."""
@@ -184,7 +207,8 @@ def evaluate(recon: Mesh, truth: Mesh, skull_landmarks: LandmarkSet) -> Evaluati
         "face_region": {"definition": "from the skull landmarks in the head frame: supraglabella height down to 10 mm "
                         "below menton, in front of the ears (5 mm ahead of the supraglenoid points); nostrils, mouth "
                         "and folds excluded (a ray along the normal meets the skin again within 25 mm)",
-                        "bounds_mm": bounds.__dict__},  # fmt: skip
+                        "bounds_mm": {k: v for k, v in bounds.__dict__.items() if k != "estimated"},
+                        "estimated": list(bounds.estimated)},  # fmt: skip
     }
     return Evaluation(recon_signed, r_region, truth_signed, t_region, metrics)
 
