@@ -313,6 +313,48 @@ def bench_case_to_report(dicom: Path, repeat: int) -> tuple[dict[str, float], di
     return seconds, ratios, info
 
 
+def bench_planning_ct(folder: Path) -> tuple[dict[str, float], dict]:
+    """The real planning CT (`rt-head-chus082`: mask, holder, couch, bite block, 3 mm slices, down to the chest),
+    fully automatic: what the extraction left out, the skull's extent, the landmarks, and for every build the
+    folds before and after the fit's unfolding and the distance to the true skin (which still carries the mask
+    where it lies on the face)."""
+    import numpy as np
+
+    from facerecon.session import Case, TableChoice, steps
+
+    t = time.perf_counter()
+    case = Case.open(folder, table=TableChoice(sex="F"))
+    steps.extract(case)
+    seconds = {"planning_ct.extract": time.perf_counter() - t}
+    t = time.perf_counter()
+    steps.detect(case)
+    seconds["planning_ct.landmarks"] = time.perf_counter() - t
+    s = case.surfaces
+    body, iso = s.info.get("body", {}), s.info["skull"].get("isolation", {})
+    info: dict[str, Any] = {
+        "mask_found": body.get("mask", {}).get("found"), "mask_ml": body.get("mask", {}).get("ml"),
+        "couch_and_holder_shells_ml": body.get("other_wide_thin_ml"),
+        "neck_cut": body.get("neck", {}), "bone_hu": round(s.thresholds.bone, 1),
+        "skull_extent_mm": [round(float(x), 1) for x in np.ptp(s.skull.vertices, axis=0)],
+        "other_bone_triangles": iso.get("triangles_other"), "registration_scale": iso.get("registration_scale"),
+        "undefined_landmarks": [n for n, lm in case.landmarks.items() if lm.status == "undefined"],
+        "builds": {},
+    }  # fmt: skip
+    for build in ("slender", "normal", "obese"):
+        case.set_table_choice(TableChoice(sex="F", build=build))
+        t = time.perf_counter()
+        r = steps.fit(case)
+        fit_s = time.perf_counter() - t
+        steps.evaluate(case)
+        m = case.comparison.evaluation.metrics
+        info["builds"][build] = {"fit_s": round(fit_s, 3), "folds_interpolating": r.folds.get("interpolating"),
+                                 "folds_left": r.folds.get("triangles"), "not_honoured": r.folds.get("not_honoured"),
+                                 "within_2_5mm_pct": m["within_2_5mm_pct"],
+                                 "truth_within_2_5mm_pct": m["truth_to_reconstruction"]["within_2_5mm_pct"],
+                                 "face_region_estimated": m["face_region"]["estimated"]}  # fmt: skip
+    return seconds, info
+
+
 def bench_gui(dicom: Path) -> dict:
     """The workstation in a real window (`python -m facerecon.gui.bench`, under xvfb-run when there is no display):
     open to first full render, slice change, crosshair move, landmark release, 3D frame, peak memory."""
@@ -427,6 +469,12 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     for k, v in gui.get("seconds", {}).items():
         seconds[f"gui.{k}"] = v
     memory.update({f"gui.{k}": v for k, v in gui.get("memory_mb", {}).items()})
+    planning = data / "rt-head-chus082" / "dicom"
+    pl_info: dict[str, Any] = {"skipped": f"{planning} not found"}
+    if planning.is_dir():
+        print("the real planning CT (rt-head-chus082), fully automatic ...")
+        pl_seconds, pl_info = bench_planning_ct(planning)
+        seconds.update(pl_seconds)
     print("the whole chain on the DICOM series, one case ...")
     ch_seconds, ch_ratios, ch_info = bench_case_to_report(dicom, repeat)
     seconds.update(ch_seconds)
@@ -440,6 +488,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         "landmarks": lm_info,
         "accuracy": ev_info,
         "case_to_report": ch_info,
+        "planning_ct": pl_info,
         "gui": gui,
         "targets": TARGETS,
         "input": str(dicom),
@@ -500,6 +549,15 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         if isinstance(e, dict):
             print(f"automatic landmarks vs reference, {label}: mean {e['mean_mm']} mm, max {e['max_mm']} mm "
                   f"(worst {', '.join(f'{n} {v[0]} mm conf {v[1]}' for n, v in e['worst'].items())})")
+    if "skipped" not in pl_info:
+        print(f"planning CT: mask found {pl_info['mask_found']} ({pl_info['mask_ml']} ml), couch/holder shells "
+              f"{pl_info['couch_and_holder_shells_ml']} ml, bone level {pl_info['bone_hu']} HU, skull "
+              f"{' x '.join(str(x) for x in pl_info['skull_extent_mm'])} mm, other bone "
+              f"{pl_info['other_bone_triangles']} triangles, undefined {', '.join(pl_info['undefined_landmarks'])}")
+        for build, b in pl_info["builds"].items():
+            print(f"  {build}: folds {b['folds_interpolating']} -> {b['folds_left']} "
+                  f"({len(b['not_honoured'])} pairs let go), {b['within_2_5mm_pct']} % within 2.5 mm "
+                  f"(true skin -> reconstruction {b['truth_within_2_5mm_pct']} %)")
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         write_json(json_path, result)

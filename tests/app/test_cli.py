@@ -184,8 +184,12 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     assert proc.returncode == 0, proc.stderr
     record = json.loads((tmp_path / "demo" / "extract" / "extract.json").read_text())
     assert record["input"]["path"].endswith("vhf_head_1mm.mha")
-    # Quadric decimation stops within a few triangles of the target.
-    assert all(199_000 <= record[s]["triangles"] <= 200_000 for s in ("skin", "skull"))
+    # Quadric decimation stops within a few triangles of the target; the bone's triangles are shared by the skull
+    # proper and the cervical spine told apart from it.
+    iso = record["skull"]["isolation"]
+    assert 199_000 <= record["skin"]["triangles"] <= 200_000
+    assert 199_000 <= iso["triangles_kept"] + iso["triangles_other"] <= 200_000
+    assert record["skull"]["triangles"] == iso["triangles_kept"] and iso["triangles_other"] > 10_000
     assert -550 < record["thresholds"]["skin_hu"] < -350 and 300 < record["thresholds"]["bone_hu"] < 500
     recon = json.loads((tmp_path / "demo" / "reconstruct" / "reconstruction.json").read_text())
     # No clicks: the landmarks were placed automatically, and the record carries their confidences.
@@ -194,15 +198,18 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     assert "automatic landmarks" in proc.stdout
     for name in ("report.html", "landmarks.png", "guides.json", "skull_landmarks.mrk.json"):
         assert (tmp_path / "demo" / "reconstruct" / name).is_file(), name
-    # The demo's figures, pinned to the values recorded for this sample (README; commit 90c0b22 and after). The
+    # The demo's figures, pinned to the values recorded for this sample (since the skull was told from the spine,
+    # the skin from what lies outside the body and the bone level taken from the head's histogram, 414.0 HU
+    # against 413.3: the bone surface is made and decimated anew, which moves some landmarks by up to 1.6 mm and
+    # the headline from 25.57 % to 25.47 %; the headline moves by a point or two with such changes). The
     # chain is deterministic on a machine; across CPUs and BLAS builds float rounding moves the decimated meshes'
     # distances by far less than 1e-3 mm, and rounding the landmarks to 1e-5 mm moved the headline by 0.02 point.
     # A regression of one point fails.
     m = json.loads((tmp_path / "demo" / "reconstruct" / "metrics.json").read_text())
-    assert m["within_2_5mm_pct"] == pytest.approx(25.57, abs=0.3)
-    assert m["within_5mm_pct"] == pytest.approx(47.64, abs=0.3)
-    assert m["mean_abs_mm"] == pytest.approx(7.196, abs=0.05)
-    assert m["truth_to_reconstruction"]["within_2_5mm_pct"] == pytest.approx(22.87, abs=0.3)
+    assert m["within_2_5mm_pct"] == pytest.approx(25.47, abs=0.3)
+    assert m["within_5mm_pct"] == pytest.approx(47.69, abs=0.3)
+    assert m["mean_abs_mm"] == pytest.approx(7.251, abs=0.05)
+    assert m["truth_to_reconstruction"]["within_2_5mm_pct"] == pytest.approx(22.77, abs=0.3)
     assert recon["versus_true_skin"]["within_2_5mm_pct"] == pytest.approx(22.1, abs=0.3)
 
 

@@ -1,0 +1,72 @@
+"""A real radiotherapy planning CT (`rt-head-chus082`: mask, head holder, couch, bite block, 3 mm slices, scanned
+down to the chest), fully automatic: the skull is cranium and mandible, the skin the patient's, the fit has no
+folds for any build, and the evaluation works although the open mouth leaves mid-philtrum undefined."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facerecon.fitting.reconstruct import folded
+from facerecon.session import Case, TableChoice, steps
+
+
+@pytest.fixture(scope="module")
+def planning_case(shared_data):
+    folder = shared_data / "rt-head-chus082" / "dicom"
+    if not folder.is_dir():
+        pytest.skip(f"{folder} not found")
+    case = Case.open(folder, table=TableChoice(sex="F"))
+    steps.detect(case)
+    return case
+
+
+def test_what_is_not_the_patient_is_left_out(planning_case):
+    info = planning_case.surfaces.info
+    body = info["body"]
+    assert body["mask"]["found"] and body["mask"]["ml"] > 20  # the thermoplastic mask (~90 ml)
+    assert body["other_wide_thin_ml"] > 500  # couch and holder shells
+    assert body["neck"]["cut"] and body["neck"]["bone_below_ml"] > 200  # clavicles, shoulders, ribs, spine below
+    # The skin of the head: no holder behind it (its base plate lies at y ~ 160-175 mm, the back of the head at
+    # 127 mm) and nothing of the holder's side clamps (~220 mm apart) beside it; the head is 166 mm across.
+    skin = planning_case.surfaces.skin.vertices
+    head = skin[:, 2] > 0
+    assert skin[head, 1].max() < 140 and np.ptp(skin[head, 0]) < 180
+
+
+def test_the_skull_is_cranium_and_mandible(planning_case):
+    s = planning_case.surfaces
+    skull, other = s.skull.vertices, s.other_bone.vertices
+    extent = np.ptp(skull, axis=0)
+    # An adult skull: ~140 mm wide, ~190 mm long, ~220 mm from vertex to menton. With the spine it was 383 mm tall
+    # and, with the shoulders, 258 mm wide.
+    assert extent[0] < 160 and extent[2] < 240, extent
+    iso = s.info["skull"]["isolation"]
+    assert 0.85 < iso["registration_scale"] < 1.15
+    # The cervical spine went to the other bone: below the skull base, behind the mandible, in the midline.
+    assert len(other) > 1000
+    assert np.median(other[:, 2]) < np.percentile(skull[:, 2], 25)
+    assert abs(np.median(other[:, 0]) - np.median(skull[:, 0])) < 15
+    # The bone level comes from the head's soft tissue (+31 HU), not the scan's fat-and-couch mode (-110 HU).
+    assert 300 < s.thresholds.bone < 500
+
+
+def test_landmarks_are_placed_and_the_fit_has_no_folds_for_any_build(planning_case):
+    undefined = [n for n, lm in planning_case.landmarks.items() if lm.status == "undefined"]
+    assert len(undefined) <= 8, undefined  # the bite block opens the mouth: a, sd, id, spm2 may go
+    for name in ("n", "g", "pog", "me", "go_L", "go_R", "zy_L", "zy_R", "or_L", "or_R"):
+        assert planning_case.landmarks[name].status == "automatic", name
+    for build in ("slender", "normal", "obese"):
+        planning_case.set_table_choice(TableChoice(sex="F", build=build))
+        result = steps.fit(planning_case)
+        assert not folded(result.aligned_template, result.mesh).any(), build
+        assert result.folds["triangles"] == 0
+
+
+def test_the_evaluation_works_with_mid_philtrum_undefined(planning_case):
+    planning_case.set_table_choice(TableChoice(sex="F"))
+    steps.fit(planning_case)
+    steps.evaluate(planning_case)
+    m = planning_case.comparison.evaluation.metrics
+    assert any(e.startswith("mid-philtrum") for e in m["face_region"]["estimated"])
+    assert m["within_2_5mm_pct"] > 30  # measured 53.3 % (the true skin still carries the mask where it touches)
