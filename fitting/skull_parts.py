@@ -7,9 +7,10 @@ vertex has a signed distance to it. A vertex inside the posed reference (the sku
 teeth) or within `tolerance_mm` outside it belongs to the skull; the rest is other bone. Of what remains, the
 pieces too small to be cranium or mandible (fragments cut off at the boundary) go with the other bone.
 
-The tolerance (12 mm) covers how far one adult skull departs from another after a similarity fit (a few mm at the
-vault, up to ~10 mm at the mastoids and the mandible's angle), while the vertebrae lie 15-40 mm below the skull
-base; what the cut keeps of them is the top of the atlas' lateral masses, which touch the occipital condyles.
+The tolerance (12 mm, scaled with the skull) is a judgement: wide enough for how one adult skull departs from
+another after a similarity fit (the mastoids, the mandible's angle, the zygomatic arches differ most), narrow
+against the vertebrae below the skull base. What it keeps of them is the top of the atlas' lateral masses, where
+they touch the occipital condyles (see the renders of the sample and rt-head-chus082 in the tests' measurements).
 """
 
 from __future__ import annotations
@@ -28,6 +29,10 @@ from .skull_atlas import MANDIBLE, SkullAtlas
 TOLERANCE_MM = 12.0
 PLAUSIBLE_SCALE = (0.75, 1.33)  # adult skulls against the reference: within about +-25 % in size
 MIN_PIECE_FRACTION = 0.02
+
+
+def _empty() -> Mesh:
+    return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
 
 
 def posed_atlas(atlas: SkullAtlas, reg: Registration) -> Mesh:
@@ -55,8 +60,7 @@ def isolate_skull(skull: Mesh, atlas: SkullAtlas, *, axes_known: bool = True, to
     if not PLAUSIBLE_SCALE[0] <= scale <= PLAUSIBLE_SCALE[1]:
         # Not a human skull at a plausible size (a phantom, or bone the registration could not make sense of):
         # nothing is taken away on the strength of that registration.
-        empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-        return skull, empty, reg, {"skipped": f"the reference skull fits this bone only at scale {scale:.2f} "
+        return skull, _empty(), reg, {"skipped": f"the reference skull fits this bone only at scale {scale:.2f} "
                                               f"(plausible {PLAUSIBLE_SCALE[0]}-{PLAUSIBLE_SCALE[1]}); all bone kept",
                                    "registration_scale": round(scale, 4)}  # fmt: skip
     signed, _, _ = ClosestPoint(posed_atlas(atlas, reg)).signed(skull.vertices)
@@ -69,7 +73,7 @@ def isolate_skull(skull: Mesh, atlas: SkullAtlas, *, axes_known: bool = True, to
     proper = kept.submesh(big[regions])
     rest_faces = ~keep_face
     rest_faces[np.flatnonzero(keep_face)[~big[regions]]] = True
-    other = skull.submesh(rest_faces) if rest_faces.any() else Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    other = skull.submesh(rest_faces) if rest_faces.any() else _empty()
     info: dict[str, Any] = {
         "method": "reference skull registered to the bone surface; bone more than "
                   f"{tolerance_mm:g} mm outside it (scaled) is not skull",  # fmt: skip

@@ -15,7 +15,7 @@ level all of it is one connected piece with the skin. It is taken apart by thick
    together with the pieces of the rest that touch it and are small and soft (nose, ears, lips, fingers).
 
 Where the mask lies on the skin it cannot be told from skin by density; there the surface may lie up to the
-mask's thickness outside the skin (the record says how much of the skin the mask touched).
+mask's thickness outside the skin (the record says when a mask was found, and this).
 """
 
 from __future__ import annotations

@@ -373,7 +373,7 @@ class Surfaces:
 def _head_bone_level(volume: Volume, head: np.ndarray, thresholds: Thresholds) -> Thresholds:
     """The bone level from the soft-tissue mode of the head alone (the body above the neck): the whole scan's
     histogram also counts couch, holders, masks and the torso's fat, which can outweigh brain and muscle (a
-    planning CT down to the chest: -110 HU against +35 HU in the head)."""
+    planning CT down to the chest: -110 HU against +31 HU in the head of rt-head-chus082)."""
     air, soft = thresholds.air_mode, thresholds.soft_mode
     found = soft_tissue_mode(volume.hu[head], low=thresholds.skin, high=air + 1.6 * (soft - air))
     if found is None or found <= thresholds.skin:

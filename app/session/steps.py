@@ -117,7 +117,7 @@ def detect(case: Case, *, progress: Progress | None = None, cancel: CancelToken 
         load(case)  # the field of view (a no-op when extract read the CT)
         start = 0.6
     t = time.perf_counter()
-    made_for, reg = getattr(case, "skull_registration", None) or (None, None)
+    made_for, reg = case.skull_registration or (None, None)
     det = detect_landmarks(case.surfaces.skull, field_of_view=case.field_of_view, atlas=load_atlas(),
                            options=DetectOptions(axes_known=case.axes_known),
                            registration=reg if made_for is case.surfaces.skull else None,
