@@ -384,8 +384,8 @@ def _hints_and_targets(hb: HintBase, base: Mesh, guides: Guides | None, hints: H
                 dst_list.append(point)
                 names.append(name)
         src, dst, pair_names = np.array(src_list), np.array(dst_list), names
-        if moved:
-            warp = ThinPlateWarp(src, dst, names=pair_names)
+        if moved:  # a live refit solves with the last full fit's smoothing at once (unfold then only counts)
+            warp = ThinPlateWarp(src, dst, names=pair_names, smoothing=_reused_smoothing(folds_from, pair_names))
             skin = Mesh(warp(base.vertices), base.faces)
     warp, skin, folds = unfold(base, src, dst, pair_names, warp, skin, reuse=folds_from)
     final_targets = dict(zip(pair_names, dst, strict=True))
@@ -414,6 +414,13 @@ def folded(before: Mesh, after: Mesh, limit_deg: float = FOLD_DEG) -> np.ndarray
     return cos < np.cos(np.radians(limit_deg))
 
 
+def _reused_smoothing(reuse: dict[str, Any] | None, names: list[str]) -> np.ndarray | None:
+    """Per pair, the smoothing an earlier fit's fold report gave (None when it let nothing go)."""
+    if not reuse or not reuse.get("approximated"):
+        return None
+    return np.where(np.isin(names, reuse["approximated"]), float(reuse["smoothing_mm"]), 0.0)
+
+
 def unfold(base: Mesh, src: np.ndarray, dst: np.ndarray, names: list[str], warp: ThinPlateWarp, skin: Mesh,
            *, reuse: dict[str, Any] | None = None) -> tuple[ThinPlateWarp, Mesh, dict[str, Any]]:  # fmt: skip
     """The warp without folds. Where targets disagree with each other (two close template points sent far apart,
@@ -425,10 +432,11 @@ def unfold(base: Mesh, src: np.ndarray, dst: np.ndarray, names: list[str], warp:
 
     `reuse` (the report of an earlier fit, for a live refit after one edit) applies that fit's smoothing to the
     same pairs and only counts the folds, without the search (tens of warps)."""
-    if reuse and reuse.get("approximated"):
-        lam = np.where(np.isin(names, reuse["approximated"]), reuse["smoothing_mm"], 0.0)
-        warp = ThinPlateWarp(src, dst, names=names, smoothing=lam)
-        skin = Mesh(warp(base.vertices), base.faces)
+    lam = _reused_smoothing(reuse, names)
+    if lam is not None:
+        if warp.smoothing is None or not np.array_equal(warp.smoothing, lam):
+            warp = ThinPlateWarp(src, dst, names=names, smoothing=lam)
+            skin = Mesh(warp(base.vertices), base.faces)
         off = np.linalg.norm(warp(src) - dst, axis=1)
         return warp, skin, {**reuse, "triangles": int(folded(base, skin).sum()), "reused": True,
                             "not_honoured": {n: round(float(o), 2) for n, o in zip(names, off, strict=True)

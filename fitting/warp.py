@@ -75,6 +75,8 @@ class ThinPlateWarp:
     def __init__(self, source: np.ndarray, target: np.ndarray, *, names: list[str] | None = None,
                  smoothing: np.ndarray | None = None):  # fmt: skip
         self.source, self.target = _check_pairs(source, target, names)
+        self.smoothing = None if smoothing is None else np.broadcast_to(np.asarray(smoothing, float),
+                                                                        (len(self.source),)).copy()  # fmt: skip
         # Work about the landmarks' centroid: CT coordinates run to ~2000 mm, which costs digits in the solve.
         self.centre = self.source.mean(0)
         src = self.source - self.centre
@@ -82,7 +84,7 @@ class ThinPlateWarp:
         a = np.zeros((n + 4, n + 4))
         a[:n, :n] = cdist(src, src)
         if smoothing is not None:  # per pair (mm): that pair is approximated, not interpolated (Wahba 1990)
-            a[np.diag_indices(n)] += np.broadcast_to(np.asarray(smoothing, float), (n,))
+            a[np.diag_indices(n)] += self.smoothing
         a[:n, n] = 1.0
         a[:n, n + 1 :] = src
         a[n, :n] = 1.0
