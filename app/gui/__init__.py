@@ -26,10 +26,12 @@ def run(input_path: Path | None = None, *, landmarks: Path | None = None, case_d
 
     from PyQt6.QtWidgets import QApplication
 
+    from .collector import GarbageCollector
     from .window import MainWindow
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("facerecon")
+    collector = GarbageCollector(parent=app)  # noqa: F841 - kept by its parent; collects on the GUI thread only
     window = MainWindow()
     window.show()
     if input_path is not None:
