@@ -19,6 +19,7 @@ from facerecon.session import records, steps
 from facerecon.session.case import Case
 from facerecon.session.folder import case_from_extract_folder, case_from_reconstruction_folder
 from facerecon.session.provenance import sha256_file
+from facerecon.volume.errors import OutputError
 from facerecon.volume.files import check_writable_folder, result_set
 from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 
@@ -232,6 +233,8 @@ def case_to_report(input_path: Path, out: Path, *, exclude: tuple[str, ...] = ()
 def write_case_report(case: Case, folder: Path, *, progress: Progress | None = None) -> tuple[dict[str, Any], Report]:
     """What the workstation's Write report does: the case's reconstruction files and its evaluation with the
     report, into `folder` (the files `reconstruct` and `evaluate` write; the evaluation is run if outdated)."""
+    if (folder / "case.json").is_file():  # its reconstruction.ply, guides.json, ... are the case's own
+        raise OutputError(folder, "it is a case folder (it holds case.json); write the report into another folder")
     mon = monitor(progress, None)
     if case.comparison is None or not case.is_current("evaluation"):
         steps.evaluate(case, progress=scaled(mon, 0.0, 0.5))

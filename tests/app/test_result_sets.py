@@ -218,3 +218,17 @@ def test_a_file_from_another_run_is_refused(phantom_ct, tmp_path):
         case_from_extract_folder(a)
     record = json.loads((b / "extract.json").read_text())
     assert set(record["outputs_sha256"]) == {"skin.ply", "skull.ply"}
+
+
+def test_the_report_is_not_written_into_a_case_folder(tmp_path):
+    """A case folder's reconstruction.ply, guides.json, ... are the case's own: the workstation's Write report
+    must not replace them with the commands' files."""
+    from facerecon import jobs
+
+    folder = tmp_path / "case"
+    folder.mkdir()
+    (folder / "case.json").write_text("{}")
+    (folder / "reconstruction.ply").write_bytes(b"the case's own")
+    with pytest.raises(OutputError, match="it is a case folder"):
+        jobs.write_case_report(None, folder)
+    assert (folder / "reconstruction.ply").read_bytes() == b"the case's own"
