@@ -62,15 +62,12 @@ class FaceBounds:
         (named in `estimated`). Only when a whole part of the face is missing is it an error."""
         estimated: list[str] = []
 
-        def at(names: list[str], axis: int) -> float | None:
-            return _mean(lm, frame, names, axis)
-
         def need(what: str, axis: int, own: list[str], *fallbacks: tuple[list[str], float, str]) -> float:
-            v = at(own, axis)
+            v = _mean(lm, frame, own, axis)
             if v is not None:
                 return v
             for names, offset, how in fallbacks:
-                v = at(names, axis)
+                v = _mean(lm, frame, names, axis)
                 if v is not None:
                     estimated.append(f"{what}: {how}")
                     return v + offset

@@ -410,8 +410,17 @@ NOT_HONOURED_MM = 1.0
 
 def folded(before: Mesh, after: Mesh, limit_deg: float = FOLD_DEG) -> np.ndarray:
     """Per triangle: turned by more than `limit_deg` from `before` (same topology) to `after`."""
-    cos = np.sum(before.face_normals() * after.face_normals(), axis=1)
-    return cos < np.cos(np.radians(limit_deg))
+    return _turned(before.face_normals(), after, limit_deg)
+
+
+def _turned(before_normals: np.ndarray, after: Mesh, limit_deg: float = FOLD_DEG) -> np.ndarray:
+    return np.sum(before_normals * after.face_normals(), axis=1) < np.cos(np.radians(limit_deg))
+
+
+def _not_honoured(warp: ThinPlateWarp, src: np.ndarray, dst: np.ndarray, names: list[str]) -> dict[str, float]:
+    """The pairs `warp` leaves more than NOT_HONOURED_MM off their targets, with that distance (mm)."""
+    off = np.linalg.norm(warp(src) - dst, axis=1)
+    return {n: round(float(o), 2) for n, o in zip(names, off, strict=True) if o > NOT_HONOURED_MM}
 
 
 def _reused_smoothing(reuse: dict[str, Any] | None, names: list[str]) -> np.ndarray | None:
@@ -437,11 +446,10 @@ def unfold(base: Mesh, src: np.ndarray, dst: np.ndarray, names: list[str], warp:
         if warp.smoothing is None or not np.array_equal(warp.smoothing, lam):
             warp = ThinPlateWarp(src, dst, names=names, smoothing=lam)
             skin = Mesh(warp(base.vertices), base.faces)
-        off = np.linalg.norm(warp(src) - dst, axis=1)
         return warp, skin, {**reuse, "triangles": int(folded(base, skin).sum()), "reused": True,
-                            "not_honoured": {n: round(float(o), 2) for n, o in zip(names, off, strict=True)
-                                             if o > NOT_HONOURED_MM}}  # fmt: skip
-    bad = folded(base, skin)
+                            "not_honoured": _not_honoured(warp, src, dst, names)}  # fmt: skip
+    base_normals = base.face_normals()  # once: every trial below is checked against them
+    bad = _turned(base_normals, skin)
     report: dict[str, Any] = {"limit_deg": FOLD_DEG, "interpolating": int(bad.sum()), "triangles": int(bad.sum()),
                               "smoothing_mm": 0.0, "approximated": [], "not_honoured": {}}  # fmt: skip
     if not bad.any() or reuse is not None:
@@ -453,11 +461,12 @@ def unfold(base: Mesh, src: np.ndarray, dst: np.ndarray, names: list[str], warp:
     best = (int(bad.sum()), warp, skin, 0.0, [])
     for k in LET_GO:
         chosen = nearest[:k]
+        let_go = np.zeros(len(src), bool)
+        let_go[chosen] = True
         for lam in SMOOTHING_MM:
-            trial = ThinPlateWarp(src, dst, names=names, smoothing=np.where(np.isin(np.arange(len(src)), chosen),
-                                                                             lam, 0.0))  # fmt: skip
+            trial = ThinPlateWarp(src, dst, names=names, smoothing=np.where(let_go, lam, 0.0))
             trial_skin = Mesh(trial(base.vertices), base.faces)
-            left = int(folded(base, trial_skin).sum())
+            left = int(_turned(base_normals, trial_skin).sum())
             if left < best[0]:
                 best = (left, trial, trial_skin, lam, [names[i] for i in chosen])
             if left == 0:
@@ -466,8 +475,7 @@ def unfold(base: Mesh, src: np.ndarray, dst: np.ndarray, names: list[str], warp:
             break
     bad_left, warp, skin, report["smoothing_mm"], report["approximated"] = best
     report["triangles"] = bad_left
-    off = np.linalg.norm(warp(src) - dst, axis=1)
-    report["not_honoured"] = {n: round(float(o), 2) for n, o in zip(names, off, strict=True) if o > NOT_HONOURED_MM}
+    report["not_honoured"] = _not_honoured(warp, src, dst, names)
     return warp, skin, report
 
 

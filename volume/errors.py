@@ -39,7 +39,7 @@ class OutputError(FaceReconError, OSError):
     """An output file cannot be written (permissions, a full disk); names the file."""
 
     def __init__(self, path: str | Path, problem: str):
-        self.path = Path(path)
+        self.path, self.problem = Path(path), problem
         super().__init__(f"{path}: cannot write: {problem}")
 
     def __str__(self) -> str:  # OSError's own str() would show an errno tuple

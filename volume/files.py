@@ -236,8 +236,7 @@ def result_set(folder: str | Path, *, replaces: Collection[str], reads: Collecti
                 with contextlib.suppress(OSError):
                     folder.rmdir()
         if isinstance(exc, OutputError) and exc.path.is_relative_to(staging):  # name the file the user knows
-            problem = str(exc).split(": cannot write: ", 1)[-1]
-            raise OutputError(folder / exc.path.relative_to(staging), problem) from None
+            raise OutputError(folder / exc.path.relative_to(staging), exc.problem) from None
         raise
 
 

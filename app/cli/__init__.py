@@ -365,10 +365,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return handlers[args.command](args)
     except FaceReconError as exc:
-        say(f"facerecon: error: {readable(flags(str(exc)))}", file=sys.stderr)
+        say(f"facerecon: error: {flags(str(exc))}", file=sys.stderr)
         return 2
     except OSError as exc:
-        where = readable(exc.filename or "")
+        where = exc.filename or ""  # `say` shows an undecodable name readably
         say(f"facerecon: error: {where}{': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -72,9 +72,7 @@ def json_bytes(record: Any, *, indent: int = 2) -> bytes:
 
 
 def _text(obj: Any) -> Any:
-    if isinstance(obj, str):
-        return readable(obj)
-    if isinstance(obj, Path):
+    if isinstance(obj, str | Path):
         return readable(obj)
     if isinstance(obj, dict):
         return {_text(k) if isinstance(k, str) else k: _text(v) for k, v in obj.items()}
