@@ -203,7 +203,6 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
     folder, picture included), accuracy against the sample's reference, and the same on a turned and a coarser
     copy of the sample (the reference moved with it)."""
 
-    import numpy as np
 
     from facerecon import jobs
     from facerecon.fitting.autolandmarks import FieldOfView, detect_landmarks
@@ -231,14 +230,7 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
 
     def errors(volume, mapping=lambda p: p) -> dict[str, Any]:
         det = detect_landmarks(extract_surfaces(volume).skull, field_of_view=FieldOfView.of(volume))
-        e = {n: float(np.linalg.norm(det.landmarks[n] - mapping(reference[n][None])[0]))
-             for n in reference.names if n in det.landmarks}  # fmt: skip
-        v = np.array(list(e.values()))
-        worst = sorted(e, key=e.get)[-3:][::-1]
-        return {"mean_mm": round(float(v.mean()), 2) if len(v) else None,
-                "max_mm": round(float(v.max()), 2) if len(v) else None,
-                "worst": {n: [round(e[n], 2), det.confidence[n]] for n in worst},
-                "undefined": [n for n in reference.names if n not in det.landmarks]}  # fmt: skip
+        return landmark_errors(det, reference, mapping)
 
     volume = load_volume(sample / "vhf_head_1mm.mha")
     info["sample"] = errors(volume)
@@ -249,6 +241,68 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
     info["reference_note"] = ("the reference skull's landmarks were mapped from this sample's reference, so the "
                               "'sample' row is in-sample for the landmarks no rule refines; the other rows test that "
                               "the landmarks move with the head")  # fmt: skip
+    return seconds, info
+
+
+def landmark_errors(det, reference, mapping=lambda p: p) -> dict[str, Any]:
+    """Distances of detected landmarks from a reference (landmarks defined in both), the worst three with their
+    confidence, and whether confidence tells the bad ones: mean error above and below confidence 0.5."""
+    import numpy as np
+
+    e = {n: float(np.linalg.norm(det.landmarks[n] - mapping(reference[n][None])[0]))
+         for n in det.landmarks.names if n in det.landmarks and n in reference}  # fmt: skip
+    v = np.array(list(e.values()))
+    worst = sorted(e, key=e.get)[-3:][::-1]
+    sure = [e[n] for n in e if det.confidence[n] >= 0.5]
+    unsure = [e[n] for n in e if det.confidence[n] < 0.5]
+    return {"compared": len(e), "mean_mm": round(float(v.mean()), 2) if len(v) else None,
+            "median_mm": round(float(np.median(v)), 2) if len(v) else None,
+            "max_mm": round(float(v.max()), 2) if len(v) else None,
+            "within_4mm": int((v <= 4.0).sum()),
+            "worst": {n: [round(e[n], 2), det.confidence[n]] for n in worst},
+            "mean_mm_confidence_ge_0_5": round(float(np.mean(sure)), 2) if sure else None,
+            "mean_mm_confidence_lt_0_5": round(float(np.mean(unsure)), 2) if unsure else None,
+            "errors_mm": {n: round(x, 2) for n, x in e.items()},
+            "undefined": [n for n in det.landmarks.names if n in reference and n not in det.landmarks]}  # fmt: skip
+
+
+def bench_landmarks_held_out(data: Path) -> tuple[dict[str, float], dict]:
+    """Leave-one-out accuracy of the automatic landmarks on the two landmarked heads: the bundled sample
+    (`docs/samples`) and the planning CT `rt-head-chus082` (`docs/references/rt-head-chus082`). The shipped reference
+    skull carries the sample's landmarks, so on the planning CT it is held out as it ships; for the sample, a
+    reference skull is built here from the planning CT's landmarks alone (the shipped skull mapped through its
+    registration onto that CT). Beside them, the in-sample figure of the shipped skull on the sample."""
+    from facerecon.fitting.autolandmarks import atlas_from_reference, detect_landmarks
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.fitting.skull_atlas import load_atlas
+    from facerecon.resources import resource_path
+    from facerecon.session import Case, steps
+
+    chus = "rt-head-chus082"
+    heads = {"sample": (resource_path("samples", "vhf", "vhf_head_1mm.mha"),
+                        resource_path("samples", "vhf", "skull_landmarks.mrk.json")),
+             chus: (data / chus / "dicom", resource_path("references", chus, "skull_landmarks.mrk.json"))}  # fmt: skip
+    skulls, fovs, refs = {}, {}, {}
+    for name, (ct, ref) in heads.items():
+        case = Case.open(ct)
+        skulls[name] = steps.extract(case).skull
+        fovs[name], refs[name] = case.field_of_view, read_markups(ref)
+    shipped = load_atlas()
+    seconds, info = {}, {}
+    t = time.perf_counter()
+    info["rt-head-chus082_held_out"] = landmark_errors(
+        detect_landmarks(skulls["rt-head-chus082"], field_of_view=fovs["rt-head-chus082"], atlas=shipped),
+        refs["rt-head-chus082"])  # fmt: skip
+    seconds["landmarks_held_out.chus082_detect"] = time.perf_counter() - t
+    t = time.perf_counter()
+    from_chus = atlas_from_reference(shipped, skulls["rt-head-chus082"], refs["rt-head-chus082"])
+    seconds["landmarks_held_out.build_reference_skull"] = time.perf_counter() - t
+    info["sample_held_out"] = landmark_errors(
+        detect_landmarks(skulls["sample"], field_of_view=fovs["sample"], atlas=from_chus), refs["sample"])
+    info["sample_in_sample"] = landmark_errors(
+        detect_landmarks(skulls["sample"], field_of_view=fovs["sample"], atlas=shipped), refs["sample"])
+    info["note"] = ("references placed by the same written rules on both heads (scripts/place_vhf_landmarks.py, "
+                    "scripts/place_chus082_landmarks.py); landmarks undefined in a reference are not compared")
     return seconds, info
 
 
@@ -475,6 +529,9 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         print("the real planning CT (rt-head-chus082), fully automatic ...")
         pl_seconds, pl_info = bench_planning_ct(planning)
         seconds.update(pl_seconds)
+        print("automatic landmarks held out (leave-one-out on the sample and rt-head-chus082) ...")
+        ho_seconds, pl_info["landmarks_held_out"] = bench_landmarks_held_out(data)
+        seconds.update(ho_seconds)
     print("the whole chain on the DICOM series, one case ...")
     ch_seconds, ch_ratios, ch_info = bench_case_to_report(dicom, repeat)
     seconds.update(ch_seconds)

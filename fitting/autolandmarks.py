@@ -56,7 +56,8 @@ from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 from facerecon.volume.progress import Progress, scaled, tick
 
-__all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView"]
+__all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView",
+           "atlas_from_reference"]
 
 #: Helper points of the reference skull that are not catalogue landmarks.
 HELPERS = ("po_L", "po_R", "cd_L", "cd_R")
@@ -267,6 +268,35 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
         "timings_s": {"rigid": round(t_rigid, 3), "nonrigid": round(time.perf_counter() - t0 - t_rigid, 3)},
     }
     return Registration(A, Ap, rigid_points, moved, S, J, options.sigmas_mm[-1], nr["residual_mm"], nr["paired"], info)
+
+
+def atlas_from_reference(atlas: SkullAtlas, skull: Mesh, reference: LandmarkSet, *,
+                         registration: Registration | None = None) -> SkullAtlas:  # fmt: skip
+    """The reference skull with its landmarks taken from another landmarked head: `reference` (LPS mm, on `skull`)
+    is mapped back through the registration of `atlas` onto `skull`; catalogue landmarks are snapped to the
+    reference surface, helper points (porions) are not; the condyle tops stay. Landmarks `reference` leaves
+    undefined are not on the result (the detector reports them as such). This is how the shipped reference skull
+    got its landmarks from the sample, and how a leave-one-out test builds one without the head it is tested on."""
+    reg = registration or register_atlas(atlas, skull)
+    closest = ClosestPoint(atlas.mesh)
+    names, points, desc = [], [], []
+    defined = reference.defined()
+    for name in [*skull_landmark_ids(), "po_L", "po_R"]:
+        if name not in defined:
+            continue
+        q = reg.inverse(defined[name][None], atlas.part_of(name))
+        names.append(name)
+        points.append(q[0] if name in HELPERS else closest.query(q)[1][0])
+        desc.append(f"from the reference landmark {name} through the registration" +
+                    ("" if name in HELPERS else ", snapped"))  # fmt: skip
+    for name in ("cd_L", "cd_R"):
+        names.append(name)
+        points.append(atlas.landmarks[name])
+        desc.append("condyle top: highest mandible vertex on this side (jaw hinge)")
+    info = {**atlas.info, "landmarks_from": {"reference": reference.info.get("name", "landmarks"),
+                                             "registration": reg.info}}  # fmt: skip
+    return SkullAtlas(atlas.mesh, atlas.part, LandmarkSet(names, np.array(points), descriptions=desc), atlas.guides,
+                      info)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------------------------

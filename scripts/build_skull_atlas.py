@@ -46,11 +46,10 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from facerecon.fitting.autolandmarks import register_atlas
+from facerecon.fitting.autolandmarks import atlas_from_reference, register_atlas
 from facerecon.fitting.frame import head_frame
-from facerecon.fitting.geometry import ClosestPoint
-from facerecon.fitting.landmarks import LandmarkSet, read_markups, skull_landmark_ids, write_markups
-from facerecon.fitting.skull_atlas import CRANIUM, MANDIBLE, SkullAtlas
+from facerecon.fitting.landmarks import LandmarkSet, read_markups, write_markups
+from facerecon.fitting.skull_atlas import MANDIBLE, SkullAtlas
 from facerecon.volume.files import atomic_write_bytes
 from facerecon.volume.io import load_volume
 from facerecon.volume.mesh import Mesh
@@ -121,24 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     ref = read_markups(SAMPLE / "skull_landmarks.mrk.json")
     guides_doc = json.loads((SAMPLE / "guides.json").read_text())
     frame = head_frame(ref)
-    names, points, desc = [], [], []
-    closest = ClosestPoint(mesh)
-    for name in skull_landmark_ids():
-        p = bare.part_of(name)
-        q = reg.inverse(ref[name][None], p)
-        names.append(name)
-        points.append(closest.query(q)[1][0])
-        desc.append(f"from the sample's reference landmark {name} through the registration, snapped")
-    for side in "LR":
-        po = ref[f"sg_{side}"] - 6.0 * frame.anterior - 6.0 * frame.superior
-        names.append(f"po_{side}")
-        points.append(reg.inverse(po[None], CRANIUM)[0])
-        desc.append("porion: the sample's supraglenoid point 6 mm back and 6 mm down (Frankfort frame), mapped")
-    for k, v in cd.items():
-        names.append(k)
-        points.append(v)
-        desc.append("condyle top: highest mandible vertex on this side (jaw hinge)")
-    landmarks = LandmarkSet(names, np.array(points), descriptions=desc)
+    porions = {f"po_{side}": ref[f"sg_{side}"] - 6.0 * frame.anterior - 6.0 * frame.superior for side in "LR"}
+    with_porions = LandmarkSet([*ref.names, *porions], np.vstack([ref.points_lps, *porions.values()]))
+    landmarks = atlas_from_reference(bare, skull, with_porions, registration=reg).landmarks
     guides = {k: reg.inverse(np.asarray(v, float)[None], bare.part_of(k))[0].round(4).tolist()
               for k, v in guides_doc["points"].items()}  # fmt: skip
 

@@ -221,6 +221,19 @@ def unit(v) -> np.ndarray:
 class Placer:
     """All the placement rules. Points are LPS mm; `frame` is the Frankfort frame once :meth:`build_frame` ran."""
 
+    #: Seeds and limits of this CT (a subclass for another CT sets its own).
+    eam_seeds = EAM_SEEDS
+    orbit_seeds = ORBIT_SEEDS
+    cranium_min_z = CRANIUM_MIN_Z
+    #: Height (z', Frankfort frame) between the jaws from which the alveolar arches are seen, and how far the rays go.
+    gap_z = -42.0
+    #: Deep rays joined to the orbit by a bridge this many pixels (0.5 mm) wide or less are not its opening (0: any
+    #: connection counts; thin orbital walls lost between thick slices let the opening leak into the nose).
+    orbit_bridge_px = 0
+    arch_ray_mm = {"lower": 50.0, "upper": 40.0}
+    #: The maxillary alveolar ridge shows at the bone level (false: spm2 is undefined).
+    upper_ridge_in_ct = True
+
     def __init__(self, scene: Scene, log=print):
         self.scene = scene
         self.log = log
@@ -230,12 +243,17 @@ class Placer:
         self.guides: dict[str, np.ndarray] = {}
         self.guide_notes: dict[str, str] = {}
         self.extra: dict[str, object] = {}
+        self.undefined: dict[str, str] = {}  # landmarks no rule can place on this CT, with the reason
 
     def put(self, name: str, p: np.ndarray, rule: str, doubt: str = "") -> None:
         self.points[name] = np.asarray(p, float)
         self.rules[name] = rule
         if doubt:
             self.doubts[name] = doubt
+
+    def undefine(self, name: str, reason: str) -> None:
+        self.undefined[name] = reason
+        self.rules[name] = f"undefined: {reason}"
 
     # -- rays in the anatomical frame ----------------------------------------------------------------------
     def ray(self, frame: Frame, start_local, dir_local, length=120.0):
@@ -267,7 +285,7 @@ class Placer:
         """
         s = SIDES[side]
         R = np.stack([frame.R[1], -s * frame.R[0], frame.R[2]])
-        c = np.asarray(EAM_SEEDS[side], float)
+        c = np.asarray(self.eam_seeds[side], float)
         start = s * frame.local(c)[0] - 95.0
         us, vs, hit, t = range_image(self.scene, R, c, (-15, 15), (-15, 15), start, res=0.5, length=90)
         U, W = np.meshgrid(us, vs)
@@ -299,12 +317,17 @@ class Placer:
         a = np.radians(ORBIT_YAW_DEG) * s
         Rl = np.array([[np.cos(a), np.sin(a), 0.0], [-np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
         R = Rl @ frame.R
-        us, vs, hit, t = range_image(self.scene, R, np.asarray(ORBIT_SEEDS[side], float), (-40, 40), (-32, 32), -60,
-                                     res=0.5, length=150)  # fmt: skip
+        us, vs, hit, t = range_image(self.scene, R, np.asarray(self.orbit_seeds[side], float), (-40, 40), (-32, 32),
+                                     -60, res=0.5, length=150)  # fmt: skip
         base = np.nanpercentile(t, 2)
         deep = np.where(np.isnan(t), np.inf, t) > base + 20.0
-        labels, _ = ndimage.label(deep)
-        comp = ndimage.binary_fill_holes(labels == labels[np.argmin(np.abs(vs)), np.argmin(np.abs(us))])
+        e = self.orbit_bridge_px
+        core = ndimage.binary_erosion(deep, iterations=e) if e else deep
+        labels, _ = ndimage.label(core)
+        comp = labels == labels[np.argmin(np.abs(vs)), np.argmin(np.abs(us))]
+        if e:  # grown back inside the deep rays: the opening without what a narrow bridge joined to it
+            comp = ndimage.binary_dilation(comp, iterations=e) & deep
+        comp = ndimage.binary_fill_holes(comp)
         if comp[0].any() or comp[-1].any() or comp[:, 0].any() or comp[:, -1].any():
             raise RuntimeError(f"orbit {side}: the opening reaches the edge of the view; move ORBIT_SEEDS")
         ring = ndimage.binary_dilation(comp) & ~comp
@@ -363,7 +386,7 @@ class Placer:
 
     def build_frame(self) -> Frame:
         sk = self.scene.skull.vertices
-        plane = symmetry_plane(sk[sk[:, 2] > CRANIUM_MIN_Z][::2], iterations=400, trim_pct=85.0)
+        plane = symmetry_plane(sk[sk[:, 2] > self.cranium_min_z][::2], iterations=400, trim_pct=85.0)
         self.plane = plane
         n, d = plane["normal"], plane["d"]
         self.log(f"midsagittal plane: n = {np.round(n, 5).tolist()}, d = {d:.3f} mm, "
@@ -410,7 +433,6 @@ class Placer:
         # maxilla below the piriform aperture, (the mandible is handled in its own plane).
         nasofrontal = max(runs, key=lambda r: zs[r[1] - 1])
         below = [r for r in runs if zs[r[1] - 1] < zs[nasofrontal[0]] - 5]
-        maxilla = min(below, key=lambda r: prof[r[0]:r[1], 1].min())  # the run holding the ANS, the most anterior
         a0, a1 = nasofrontal
         nf_z, nf = zs[a0:a1], prof[a0:a1]
         na_i = 0  # the lowest ray that still meets the nasal bones
@@ -430,6 +452,14 @@ class Placer:
         self.put("n", F.world(nf[n_i]),
                  "nasion: the deepest (max y') point of the midline nasal-root concavity between na and g",
                  "the frontonasal suture is not visible in this 1 mm CT; the deepest point of the concavity stands in")
+        self.profile = {"zs": zs, "prof": prof}
+        if not below:
+            why = ("no forward-facing bone on the midline below the nasal bones: the anterior maxilla lies below the "
+                   "bone level in this CT")
+            for name in ("tr", "a", "sd"):
+                self.undefine(name, why + (" (tr's height needs the nasal spine)" if name == "tr" else ""))
+            return
+        maxilla = min(below, key=lambda r: prof[r[0]:r[1], 1].min())  # the run holding the ANS, the most anterior
         # tr: facial thirds canon, upper third (hairline to glabella) = middle third (glabella to subnasale ~ ANS).
         m0, m1 = maxilla
         mz, mx = zs[m0:m1], prof[m0:m1]
@@ -687,10 +717,13 @@ class Placer:
                  "mandible's profile (most anterior hit of the sections within 2.5 mm of its midline, so that the "
                  "embrasure between the incisors does not count); the midline hit at that height",
                  f"a shallow concavity ({depth[b_i]:.1f} mm) on roots bared by alveolar recession")
-        # me: lowest point of the symphysis: rays upwards in the mandible's midline plane.
-        pog_l = cp[pog_i]
-        ys = np.arange(pog_l[1] - 3.0, pog_l[1] + 15.0 + 1e-9, 0.25)
-        starts = np.stack([np.zeros_like(ys), ys, np.full_like(ys, pog_l[2] - 30.0)], 1)
+        self.place_menton(cp[pog_i])
+
+    def place_menton(self, pog_local: np.ndarray) -> None:
+        """me: lowest point of the symphysis: rays upwards in the mandible's midline plane, behind pogonion."""
+        M = self.mframe
+        ys = np.arange(pog_local[1] - 3.0, pog_local[1] + 15.0 + 1e-9, 0.25)
+        starts = np.stack([np.zeros_like(ys), ys, np.full_like(ys, pog_local[2] - 30.0)], 1)
         hit, t = self.scene.cast(M.world(starts), M.R[2], length=40)
         i = int(np.nanargmin(M.local(hit)[:, 2]))
         self.put("me", hit[i],
@@ -778,8 +811,8 @@ class Placer:
         """
         sign = -1.0 if jaw == "lower" else 1.0
         R = np.stack([frame.R[0], sign * frame.R[2], frame.R[1]])  # u = x', rays along -+z', v = y'
-        us, vs, hit, t = range_image(self.scene, R, frame.world([0.0, -50.0, -42.0]), (-55, 55), (-50, 40), 0.0,
-                                     res=0.5, length=50 if jaw == "lower" else 40)  # fmt: skip
+        us, vs, hit, t = range_image(self.scene, R, frame.world([0.0, -50.0, self.gap_z]), (-55, 55), (-50, 40), 0.0,
+                                     res=0.5, length=self.arch_ray_mm[jaw])  # fmt: skip
         z = frame.local(hit.reshape(-1, 3))[:, 2].reshape(t.shape)
         z[t == 0] = np.nan  # rays that start inside bone (rami, coronoids)
         f = RegularGridInterpolator((vs - 50.0, us), z, bounds_error=False, fill_value=np.nan)
@@ -834,10 +867,12 @@ class Placer:
         F, M = self.frame, self.mframe
         lower_m2 = sum(list(CROWN_WIDTHS_LOWER.values())[:-1]) + 0.5 * CROWN_WIDTHS_LOWER["M2"]
         upper_m2 = sum(list(CROWN_WIDTHS_UPPER.values())[:-1]) + 0.5 * CROWN_WIDTHS_UPPER["M2"]
-        lower, upper = self.arch(M, "lower"), self.arch(F, "upper")
+        lower = self.arch(M, "lower")
+        upper = self.arch(F, "upper") if self.upper_ridge_in_ct else None
         self.arches = {"lower": lower, "upper": upper}
-        self.extra["arch_fit_rms_mm"] = {"lower": round(lower["fit_rms_mm"], 2), "upper": round(upper["fit_rms_mm"], 2)}
-        edge = 0.5 * (self.incisors["L"]["edge"] + self.incisors["R"]["edge"])
+        self.extra["arch_fit_rms_mm"] = {"lower": round(lower["fit_rms_mm"], 2),
+                                         "upper": None if upper is None else round(upper["fit_rms_mm"], 2)}
+        edge = self.lower_incisal_point()
         occl = {}
         for side in SIDES:
             st = self.station(M, lower, side, lower_m2, "lower")
@@ -854,6 +889,11 @@ class Placer:
                      "no lower molars (edentulous posterior mandible): the M2 position is a population estimate "
                      "(+-5 mm along the arch)")
             occl[side] = M.world(c + np.array([0.0, 0.0, CROWN_HEIGHT_M2_LOWER + CEJ_TO_CREST]))
+            self.extra[f"m2_station_{side}"] = {"lower_crest_frame": np.round(F.local(M.world(c)), 2).tolist()}
+            if upper is None:
+                self.undefine(f"spm2_{side}", "the maxillary alveolar ridge lies below the bone level in this CT (no "
+                                              "upper arch to place the second molar's station on)")
+                continue
             st_u = self.station(F, upper, side, upper_m2, "upper")
             cu = st_u["crest"]
             p = self.buccal_point(F, cu, st_u["normal"], cu[2] + SPM2_ABOVE_CREST, 12.0)
@@ -864,8 +904,7 @@ class Placer:
                      "crest (ray from the vestibule, 12 mm out, inside the coronoid process)",
                      "edentulous maxilla: the ridge has resorbed inwards and upwards, so both the arch position and "
                      "the height are estimates (+-5 mm)")
-            self.extra[f"m2_station_{side}"] = {"lower_crest_frame": np.round(F.local(M.world(c)), 2).tolist(),
-                                                "upper_crest_frame": np.round(cu, 2).tolist()}  # fmt: skip
+            self.extra[f"m2_station_{side}"]["upper_crest_frame"] = np.round(cu, 2).tolist()
         # Lower occlusal plane: the lower incisal edge and both estimated M2 occlusal points.
         pts = np.array([edge, occl["L"], occl["R"]])
         nrm = unit(np.cross(pts[1] - pts[0], pts[2] - pts[0]))
@@ -893,6 +932,10 @@ class Placer:
                      "no molars in either jaw: the occlusal plane behind the incisors is estimated (+-4 mm in height)")
         self.lower_m2_arc, self.upper_m2_arc = lower_m2, upper_m2
 
+    def lower_incisal_point(self) -> np.ndarray:
+        """The front point of the lower occlusal plane: the midpoint of the lower central incisors' edges."""
+        return 0.5 * (self.incisors["L"]["edge"] + self.incisors["R"]["edge"])
+
     def _plane_z(self, frame: Frame, x: float, y: float) -> float:
         """z' of the lower occlusal plane above (x', y')."""
         p0 = frame.local(self.occlusal_plane["point"])
@@ -901,6 +944,10 @@ class Placer:
 
     # -- guides (paper section 4.3) ------------------------------------------------------------------------------
     def place_guides(self) -> None:
+        self.place_nasal_guides()
+        self.place_teeth_guides()
+
+    def place_nasal_guides(self) -> None:
         F = self.frame
         g, notes = self.guides, self.guide_notes
         # Piriform aperture: frontal range image; the opening = rays that pass >= 15 mm behind the A point (or
@@ -938,6 +985,10 @@ class Placer:
         notes["nasal_spine"] = ("tip = most anterior midline point of the maxilla below the aperture; base = where "
                                 "the spine leaves the maxilla, on its axis at the depth (y') of the A point. The thin "
                                 "spine tip may be truncated by the 1 mm CT / bone level (likely 1-2 mm longer)")
+
+    def place_teeth_guides(self) -> None:
+        F = self.frame
+        g, notes = self.guides, self.guide_notes
         # Lower front teeth (present): canines and the left first premolar, from a crown slab as for the incisors.
         low = self.lower_canines()
         # The maxilla is edentulous: the upper canine features are estimated from the lower canines with the mean
@@ -1126,8 +1177,8 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def place_all(scene: Scene, log=print) -> Placer:
-    P = Placer(scene, log)
+def place_all(scene: Scene, log=print, placer: type[Placer] | None = None) -> Placer:
+    P = (placer or Placer)(scene, log)
     P.build_frame()
     for side in SIDES:
         o = P.orbits[side]
@@ -1162,26 +1213,30 @@ def place_all(scene: Scene, log=print) -> Placer:
 def finish(P: Placer) -> dict:
     """Apply overrides, snap everything to the skull mesh, and collect the outputs."""
     ids = skull_landmark_ids()
-    missing = [k for k in ids if k not in P.points]
+    missing = [k for k in ids if k not in P.points and k not in P.undefined]
     if missing:
         raise RuntimeError(f"no rule placed: {missing}")
+    for k in P.undefined:
+        P.points[k] = np.full(3, np.nan)
     computed = {k: P.points[k].copy() for k in ids}
     for name, (xyz, why) in OVERRIDES.items():
         P.points[name] = np.asarray(xyz, float)
         P.rules[name] = f"{P.rules[name]} -- MANUAL OVERRIDE: {why}"
-    raw = np.array([P.points[k] for k in ids])
-    snapped, dist = closest_on_mesh(P.scene.skull, raw)
-    guide_snap = ["nasal_aperture_L", "nasal_aperture_R", "nasal_spine_tip", "lower_incisor_edge"]
-    g_snapped, g_dist = closest_on_mesh(P.scene.skull, np.array([P.guides[k] for k in guide_snap]))
+    placed = [k for k in ids if k not in P.undefined]
+    snapped, dist = closest_on_mesh(P.scene.skull, np.array([P.points[k] for k in placed]))
+    final = {k: np.full(3, np.nan) for k in ids} | dict(zip(placed, snapped, strict=True))
+    guide_snap = [k for k in ("nasal_aperture_L", "nasal_aperture_R", "nasal_spine_tip", "lower_incisor_edge")
+                  if k in P.guides]  # fmt: skip
+    g_snapped, g_dist = closest_on_mesh(P.scene.skull, np.array([P.guides[k] for k in guide_snap]).reshape(-1, 3))
     for k, q in zip(guide_snap, g_snapped, strict=True):
         P.guides[k] = q
     sup_names = list(P.supporting)
-    s_snapped, s_dist = closest_on_mesh(P.scene.skull, np.array([P.supporting[k] for k in sup_names]))
+    s_snapped, s_dist = closest_on_mesh(P.scene.skull, np.array([P.supporting[k] for k in sup_names]).reshape(-1, 3))
     P.supporting = dict(zip(sup_names, s_snapped, strict=True))
-    final = dict(zip(ids, snapped, strict=True))
-    P.guides["lower_cej"] = final["id"]
-    P.guides["upper_cej"] = final["sd"]
-    return {"ids": ids, "final": final, "computed": computed, "snap_mm": dict(zip(ids, dist, strict=True)),
+    if "lower_incisor_edge" in P.guides:  # the teeth guides were placed
+        P.guides["lower_cej"] = final["id"]
+        P.guides["upper_cej"] = final["sd"]
+    return {"ids": ids, "final": final, "computed": computed, "snap_mm": dict(zip(placed, dist, strict=True)),
             "guide_snap_mm": dict(zip(guide_snap, g_dist, strict=True)),
             "supporting_snap_mm": dict(zip(sup_names, s_dist, strict=True))}  # fmt: skip
 
@@ -1335,24 +1390,39 @@ _SIDE_SETS = {
 _SIDE_SETS["R"] = [k.replace("_L", "_R") for k in _SIDE_SETS["L"]]
 
 
-def render_docs(P: Placer, final: dict[str, np.ndarray], guides: dict) -> list[Path]:
-    DOCS.mkdir(parents=True, exist_ok=True)
+def render_docs(P: Placer, final: dict[str, np.ndarray], guides: dict | None, *, docs: Path = DOCS,
+                prefix: str = "vhf", label: str = "VHF") -> list[Path]:  # fmt: skip
+    docs.mkdir(parents=True, exist_ok=True)
     out = []
     front_hidden = {"sg_L", "sg_R", "mp_L", "mp_R", "go_L", "go_R", "ol_L", "ol_R", "zy_L", "zy_R", "spm2_L", "spm2_R"}
     for name, (title, direction, up, centre, half, which, with_guides, clip) in VIEWS_DOC.items():
         names = [k for k in final if k not in front_hidden] if which is None else _SIDE_SETS[which]
         gpts = extra = None
+        if with_guides and guides is None:
+            continue
         if with_guides:
             gpts = {k: np.asarray(v) for k, v in guides["points"].items()}
             extra = {k.replace("lower_canine_", "lc_"): np.asarray(v) for k, v in guides["supporting_points"].items()
                      if k.startswith("lower_canine")}  # fmt: skip
         size = (1100, 1300) if name == "front" else (1200, 1100) if name in ("left", "right") else (1100, 1100)
-        out.append(render_view(P.scene.skull, P.frame, DOCS / f"vhf_landmarks_{name}.png",
-                               title=f"VHF skull landmarks: {title}", direction=direction, up=up, centre_local=centre,
-                               half_height=half, points={k: final[k] for k in names}, guide_points=gpts,
+        placed = {k: final[k] for k in names if np.isfinite(final[k]).all()}
+        out.append(render_view(P.scene.skull, P.frame, docs / f"{prefix}_landmarks_{name}.png",
+                               title=f"{label} skull landmarks: {title}", direction=direction, up=up,
+                               centre_local=centre, half_height=half, points=placed, guide_points=gpts,
                                extra_points=extra, clip_local=clip, size=size,
                                radius=1.6 if half > 60 else 0.9))  # fmt: skip
     return out
+
+
+def table_rows(P: Placer, res: dict) -> list[str]:
+    """The landmark table's rows: id, LPS position, the rule used and its doubt."""
+    rows = []
+    for k in res["ids"]:
+        p = res["final"][k]
+        rule = P.rules[k].replace("|", "/")
+        doubt = P.doubts.get(k, "").replace("|", "/")
+        rows.append(f"| `{k}` | {p[0]:.2f} | {p[1]:.2f} | {p[2]:.2f} | {rule} | {doubt} |")
+    return rows
 
 
 def write_docs_table(P: Placer, res: dict, values: dict) -> None:
@@ -1386,11 +1456,7 @@ def write_docs_table(P: Placer, res: dict, values: dict) -> None:
         "| id | L (mm) | P (mm) | S (mm) | rule | doubt |",
         "|---|---:|---:|---:|---|---|",
     ]
-    for k in res["ids"]:
-        p = res["final"][k]
-        rule = P.rules[k].replace("|", "/")
-        doubt = P.doubts.get(k, "").replace("|", "/")
-        lines.append(f"| `{k}` | {p[0]:.2f} | {p[1]:.2f} | {p[2]:.2f} | {rule} | {doubt} |")
+    lines += table_rows(P, res)
     lines += ["", "## Hint guides (`guides.json`)", "", "| value | mm |", "|---|---:|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in values.items()]
     lines += ["", "Notes:", ""]

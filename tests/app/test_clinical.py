@@ -70,3 +70,39 @@ def test_the_evaluation_works_with_mid_philtrum_undefined(planning_case):
     m = planning_case.comparison.evaluation.metrics
     assert any(e.startswith("mid-philtrum") for e in m["face_region"]["estimated"])
     assert m["within_2_5mm_pct"] > 30  # measured 53.3 % (the true skin still carries the mask where it touches)
+
+
+def test_the_held_out_reference_lies_on_this_skull_and_validates(planning_case, shared_data):
+    """The reference landmarks placed by definition on this CT (`docs/references/rt-head-chus082`) are on the
+    skull the extraction gives (the placement script snapped them to it: a changed extraction shows here first),
+    and the file is a valid 3D Slicer markups file."""
+    import json
+
+    import jsonschema
+
+    from facerecon.fitting.geometry import ClosestPoint
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.resources import resource_path
+
+    path = resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json")
+    schema = json.loads((shared_data / "formats" / "markups-schema-v1.0.3.json").read_text())
+    jsonschema.validate(json.loads(path.read_text()), schema)
+    ref = read_markups(path).defined()
+    assert len(ref) >= 28  # 38 + 2 porions; the lost thin bone (nasal tips, anterior maxilla) leaves the rest
+    d, _, _ = ClosestPoint(planning_case.surfaces.skull).query(ref.points_lps)
+    assert d.max() < 1.0, dict(zip(ref.names, d.round(2), strict=True))  # snapped to the same surface
+
+
+def test_automatic_landmarks_on_a_head_the_reference_skull_was_not_built_from(planning_case):
+    """The held-out figure: the shipped reference skull carries only the sample's landmarks. Measured 3.73 mm mean,
+    2.49 mm median, 11.7 mm max over 28 landmarks (go_L and sbm2 worst); the target of mean 2 / max 6 mm is not
+    reached. The bound guards against regressions."""
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.resources import resource_path
+
+    ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
+    errors = {n: float(np.linalg.norm(lm.point_lps - ref[n])) for n, lm in planning_case.landmarks.items()
+              if lm.point_lps is not None and n in ref}  # fmt: skip
+    assert len(errors) >= 25
+    assert np.mean(list(errors.values())) < 4.5, errors
+    assert np.median(list(errors.values())) < 3.0, errors
