@@ -202,8 +202,6 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
     """Automatic landmarks on the bundled sample: time after extraction (the `landmarks` command on an extract
     folder, picture included), accuracy against the sample's reference, and the same on a turned and a coarser
     copy of the sample (the reference moved with it)."""
-
-
     from facerecon import jobs
     from facerecon.fitting.autolandmarks import FieldOfView, detect_landmarks
     from facerecon.fitting.landmarks import read_markups
@@ -290,12 +288,11 @@ def bench_landmarks_held_out(data: Path) -> tuple[dict[str, float], dict]:
     shipped = load_atlas()
     seconds, info = {}, {}
     t = time.perf_counter()
-    info["rt-head-chus082_held_out"] = landmark_errors(
-        detect_landmarks(skulls["rt-head-chus082"], field_of_view=fovs["rt-head-chus082"], atlas=shipped),
-        refs["rt-head-chus082"])  # fmt: skip
+    info[f"{chus}_held_out"] = landmark_errors(detect_landmarks(skulls[chus], field_of_view=fovs[chus], atlas=shipped),
+                                               refs[chus])  # fmt: skip
     seconds["landmarks_held_out.chus082_detect"] = time.perf_counter() - t
     t = time.perf_counter()
-    from_chus = atlas_from_reference(shipped, skulls["rt-head-chus082"], refs["rt-head-chus082"])
+    from_chus = atlas_from_reference(shipped, skulls[chus], refs[chus])
     seconds["landmarks_held_out.build_reference_skull"] = time.perf_counter() - t
     info["sample_held_out"] = landmark_errors(
         detect_landmarks(skulls["sample"], field_of_view=fovs["sample"], atlas=from_chus), refs["sample"])
