@@ -48,10 +48,10 @@ from place_vhf_landmarks import (
     place_all,
     render_docs,
     table_rows,
+    write_reference_markups,
 )
 from scipy.spatial import cKDTree
 
-from facerecon.fitting.landmarks import LandmarkSet, write_markups
 from facerecon.session import Case, steps
 from facerecon.session.provenance import hash_input
 from facerecon.volume.files import atomic_write_bytes
@@ -75,9 +75,7 @@ def build_scene(case: Case) -> tuple[Scene, dict]:
     level = float(surfaces.thresholds.bone)
     field = volume.hu.astype(np.float32)
     kji = np.argwhere(field >= level)
-    ijk = kji[:, ::-1].astype(float)
-    lps = ijk @ np.asarray(volume.ijk_to_lps)[:3, :3].T + np.asarray(volume.ijk_to_lps)[:3, 3]
-    d, _ = cKDTree(surfaces.skull.vertices).query(lps, distance_upper_bound=BLANK_MM)
+    d, _ = cKDTree(surfaces.skull.vertices).query(volume.index_to_lps(kji[:, ::-1]), distance_upper_bound=BLANK_MM)
     far = ~np.isfinite(d)
     field[tuple(kji[far].T)] = 0.0
     return Scene(volume, surfaces.skull, level, field), surfaces.thresholds.as_dict()
@@ -95,52 +93,34 @@ class Chus082Placer(Placer):
     arch_ray_mm = {"lower": 45.0, "upper": 45.0}
     upper_ridge_in_ct = False  # a height map from the gap between the jaws finds only the palate's thickest parts
 
-    def drop(self, name: str, reason: str) -> None:
-        """A rule's result that fails its own plausibility check on this CT: undefined, with the reason."""
-        self.points.pop(name, None)
-        self.doubts.pop(name, None)
-        self.undefine(name, reason)
-        self.log(f"{name}: undefined ({reason})")
-
-    def place_cranial_midline(self) -> None:
-        super().place_cranial_midline()
-        length = float(np.linalg.norm(self.points["na"] - self.points["n"]))
-        if length < MIN_NASAL_BONES_MM:
-            self.drop("na", f"the nasal bones' rule ends {length:.1f} mm from nasion (adults ~20-25 mm): their thin "
-                            "lower part lies below the bone level in this 3 mm CT")
-            self.drop("n", "the nasal-root concavity has no lower side (the nasal bones are lost below the bone "
-                           "level), so its deepest point is not determined")
-        self.extra["nasal_bones_n_to_na_mm"] = round(length, 1)
-
-    def orbit_crests(self, frame, side):
-        o = super().orbit_crests(frame, side)
-        # The medial rim lies in front of the lateral rim (the orbits face forwards and outwards): a medial crest
-        # behind the lateral one is the thin medial wall, not its margin.
-        behind = frame.local(o["en"])[1] - frame.local(o["ex"])[1]
-        o["en_behind_ex_mm"] = float(behind)
-        return o
-
     def review(self) -> None:
-        """Checks of rules that place their point whatever the CT shows."""
+        """Plausibility checks of rules that place their point whatever the CT shows; a point that fails is
+        undefined, with the reason. Nothing placed after them depends on the points they take back."""
+        F, pts = self.frame, self.points
+        length = float(np.linalg.norm(pts["na"] - pts["n"]))
+        self.extra["nasal_bones_n_to_na_mm"] = round(length, 1)
+        if length < MIN_NASAL_BONES_MM:
+            self.undefine("na", f"the nasal bones' rule ends {length:.1f} mm from nasion (adults ~20-25 mm): their "
+                                "thin lower part lies below the bone level in this 3 mm CT")
+            self.undefine("n", "the nasal-root concavity has no lower side (the nasal bones are lost below the bone "
+                               "level), so its deepest point is not determined")
+        sci = 0.5 * (F.local(pts["sci_L"])[2] + F.local(pts["sci_R"])[2])
         for side in ("L", "R"):
-            behind = self.orbits[side]["en_behind_ex_mm"]
+            z = F.local(pts[f"fe_{side}"])[2]
+            if z > sci + 55.0 - 1.5:
+                self.undefine(f"fe_{side}", "no boss inside the search window: the largest residual from the "
+                                            f"forehead sphere lies on the window's upper edge ({z - sci:.0f} mm above "
+                                            "the supraorbital level); 3 mm slice terraces on the forehead are as high "
+                                            "as the bosses")
+        for side in ("L", "R"):
+            # The medial rim lies in front of the lateral rim (the orbits face forwards and outwards): a medial crest
+            # behind the lateral one is the thin medial wall, not its margin.
+            behind = float(F.local(pts[f"en_{side}"])[1] - F.local(pts[f"ex_{side}"])[1])
             self.extra[f"en_{side}_behind_ex_mm"] = round(behind, 1)
             if behind > 0.0:
-                self.drop(f"en_{side}", f"the medial crest found lies {behind:.0f} mm behind the lateral orbital rim: "
-                                        "the thin medial rim is lost between the 3 mm slices and the rule met the "
-                                        "medial wall")
-
-    def place_frontal_eminences(self) -> None:
-        super().place_frontal_eminences()
-        F = self.frame
-        sci = 0.5 * (F.local(self.orbits["L"]["sci"])[2] + F.local(self.orbits["R"]["sci"])[2])
-        for side in ("L", "R"):
-            z = F.local(self.points[f"fe_{side}"])[2]
-            if z > sci + 55.0 - 1.5:
-                self.drop(f"fe_{side}", "no boss inside the search window: the largest residual from the forehead "
-                                        f"sphere lies on the window's upper edge ({z - sci:.0f} mm above the "
-                                        "supraorbital level); 3 mm slice terraces on the forehead are as high as "
-                                        "the bosses")
+                self.undefine(f"en_{side}", f"the medial crest found lies {behind:.0f} mm behind the lateral orbital "
+                                            "rim: the thin medial rim is lost between the 3 mm slices and the rule "
+                                            "met the medial wall")
 
     def place_mandible_midline(self) -> None:
         """id: the edentulous mandible's alveolar crest in its midline; pog, b, me by the sample's rules."""
@@ -229,17 +209,10 @@ def main(argv: list[str] | None = None) -> int:
         "measurements": json.loads(json.dumps(P.extra, default=float)),
         "credit": CREDIT,
     }  # fmt: skip
-    ids = res["ids"]
-    descriptions = [P.rules[k] + (f" [doubt: {P.doubts[k]}]" if k in P.doubts else "") for k in ids]
     porions, _ = closest_on_mesh(scene.skull, np.array([P.porions["L"], P.porions["R"]]))
-    names = [*ids, "po_L", "po_R"]
-    points = np.array([*(res["final"][k] for k in ids), *porions])
-    descriptions += ["porion (helper, not a catalogue landmark): top of the bony external auditory meatus"] * 2
-    status = ["undefined" if k in P.undefined else "defined" for k in names]
-    lms = LandmarkSet(names, points, status, descriptions)
-    OUT.mkdir(parents=True, exist_ok=True)
-    write_markups(lms, OUT / "skull_landmarks.mrk.json", name="rt-head-chus082 reference skull landmarks",
-                  provenance=provenance)  # fmt: skip
+    why = "porion (helper, not a catalogue landmark): top of the bony external auditory meatus"
+    write_reference_markups(P, res, OUT / "skull_landmarks.mrk.json", name="rt-head-chus082 reference skull landmarks",
+                            provenance=provenance, helpers={"po_L": (porions[0], why), "po_R": (porions[1], why)})
     atomic_write_bytes(OUT / "CREDIT.md", [(
         "# rt-head-chus082 reference landmarks\n\n"
         "`skull_landmarks.mrk.json` holds skull landmarks placed by `scripts/place_chus082_landmarks.py` on the CT "

@@ -252,8 +252,12 @@ class Placer:
             self.doubts[name] = doubt
 
     def undefine(self, name: str, reason: str) -> None:
+        """No position for `name` on this CT (a point a rule placed is taken back), with the reason."""
+        self.points.pop(name, None)
+        self.doubts.pop(name, None)
         self.undefined[name] = reason
         self.rules[name] = f"undefined: {reason}"
+        self.log(f"{name}: undefined ({reason})")
 
     # -- rays in the anatomical frame ----------------------------------------------------------------------
     def ray(self, frame: Frame, start_local, dir_local, length=120.0):
@@ -499,7 +503,6 @@ class Placer:
                  "supradentale: the maxilla is edentulous (no central incisors), so the midline alveolar crest stands "
                  "in: the lowest point of the anterior alveolar ridge in the midsagittal plane (rays along +z')",
                  "no upper incisors: the CEJ level is unknown and the resorbed ridge lies higher than it did")
-        self.profile = {"zs": zs, "prof": prof}
 
     # -- side of the skull ---------------------------------------------------------------------------------------
     def lateral_image(self, side: str, y_rng, z_rng, res: float = 0.5):
@@ -1271,22 +1274,27 @@ GUIDE_KEYS = ["nasal_aperture_L", "nasal_aperture_R", "nasal_spine_base", "nasal
               "upper_incisor_edge", "lower_incisor_edge"]  # fmt: skip
 
 
-def write_outputs(P: Placer, res: dict, provenance: dict) -> tuple[dict, dict]:
-    ids, final = res["ids"], res["final"]
-    descriptions = []
-    for k in ids:
-        d = P.rules[k]
-        if k in P.doubts:
-            d += f" [doubt: {P.doubts[k]}]"
-        descriptions.append(d)
-    lms = LandmarkSet(ids, np.array([final[k] for k in ids]), ["defined"] * len(ids), descriptions)
-    write_markups(lms, MARKUPS, name="vhf_skull_landmarks", provenance=provenance)
+def write_reference_markups(P: Placer, res: dict, path: Path, *, name: str, provenance: dict,
+                            helpers: dict[str, tuple[np.ndarray, str]] | None = None) -> None:  # fmt: skip
+    """The catalogue landmarks (description = rule and doubt; undefined where no rule could place them) and any
+    helper points, as 3D Slicer markups, validated against the schema when ``../shared`` has it."""
+    ids, final, helpers = res["ids"], res["final"], helpers or {}
+    descriptions = [P.rules[k] + (f" [doubt: {P.doubts[k]}]" if k in P.doubts else "") for k in ids]
+    lms = LandmarkSet([*ids, *helpers], np.array([*(final[k] for k in ids), *(p for p, _ in helpers.values())]),
+                      ["undefined" if k in P.undefined else "defined" for k in ids] + ["defined"] * len(helpers),
+                      descriptions + [why for _, why in helpers.values()])  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_markups(lms, path, name=name, provenance=provenance)
     schema_path = ROOT.parent / "shared" / "data" / "formats" / "markups-schema-v1.0.3.json"
     if schema_path.is_file():
         import jsonschema
 
-        jsonschema.validate(json.loads(MARKUPS.read_text()), json.loads(schema_path.read_text()))
-        P.log(f"{MARKUPS.relative_to(ROOT)}: valid against {schema_path.name}")
+        jsonschema.validate(json.loads(path.read_text()), json.loads(schema_path.read_text()))
+        P.log(f"{path.relative_to(ROOT)}: valid against {schema_path.name}")
+
+
+def write_outputs(P: Placer, res: dict, provenance: dict) -> tuple[dict, dict]:
+    write_reference_markups(P, res, MARKUPS, name="vhf_skull_landmarks", provenance=provenance)
     F = P.frame
     pts = {k: [round(float(c), 3) for c in P.guides[k]] for k in GUIDE_KEYS}
     values = guide_values(pts, F.R[0])
