@@ -264,40 +264,34 @@ def landmark_errors(det, reference, mapping=lambda p: p) -> dict[str, Any]:
             "undefined": [n for n in det.landmarks.names if n in reference and n not in det.landmarks]}  # fmt: skip
 
 
-def bench_landmarks_held_out(data: Path) -> tuple[dict[str, float], dict]:
+def bench_landmarks_held_out(planning) -> tuple[dict[str, float], dict]:
     """Leave-one-out accuracy of the automatic landmarks on the two landmarked heads: the bundled sample
-    (`docs/samples`) and the planning CT `rt-head-chus082` (`docs/references/rt-head-chus082`). The shipped reference
-    skull carries the sample's landmarks, so on the planning CT it is held out as it ships; for the sample, a
-    reference skull is built here from the planning CT's landmarks alone (the shipped skull mapped through its
-    registration onto that CT). Beside them, the in-sample figure of the shipped skull on the sample."""
+    (`docs/samples`) and the planning CT `rt-head-chus082` (`docs/references/rt-head-chus082`), given as its case
+    with the automatic landmarks detected. The shipped reference skull carries the sample's landmarks, so on the
+    planning CT it is held out as it ships; for the sample, a reference skull is built here from the planning CT's
+    landmarks alone (the shipped skull mapped through its registration onto that CT, the one the extraction
+    made). Beside them, the in-sample figure of the shipped skull on the sample."""
     from facerecon.fitting.autolandmarks import atlas_from_reference, detect_landmarks
     from facerecon.fitting.landmarks import read_markups
     from facerecon.fitting.skull_atlas import load_atlas
     from facerecon.resources import resource_path
     from facerecon.session import Case, steps
 
-    chus = "rt-head-chus082"
-    heads = {"sample": (resource_path("samples", "vhf", "vhf_head_1mm.mha"),
-                        resource_path("samples", "vhf", "skull_landmarks.mrk.json")),
-             chus: (data / chus / "dicom", resource_path("references", chus, "skull_landmarks.mrk.json"))}  # fmt: skip
-    skulls, fovs, refs = {}, {}, {}
-    for name, (ct, ref) in heads.items():
-        case = Case.open(ct)
-        skulls[name] = steps.extract(case).skull
-        fovs[name], refs[name] = case.field_of_view, read_markups(ref)
-    shipped = load_atlas()
+    sample = Case.open(resource_path("samples", "vhf", "vhf_head_1mm.mha"))
+    skull = steps.extract(sample).skull
+    sample_ref = read_markups(resource_path("samples", "vhf", "skull_landmarks.mrk.json"))
+    planning_ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
     seconds, info = {}, {}
+    info["rt-head-chus082_held_out"] = landmark_errors(planning.detection, planning_ref)
     t = time.perf_counter()
-    info[f"{chus}_held_out"] = landmark_errors(detect_landmarks(skulls[chus], field_of_view=fovs[chus], atlas=shipped),
-                                               refs[chus])  # fmt: skip
-    seconds["landmarks_held_out.chus082_detect"] = time.perf_counter() - t
-    t = time.perf_counter()
-    from_chus = atlas_from_reference(shipped, skulls[chus], refs[chus])
+    made_for, reg = planning.skull_registration or (None, None)
+    from_planning = atlas_from_reference(load_atlas(), planning.surfaces.skull, planning_ref,
+                                         registration=reg if made_for is planning.surfaces.skull else None)
     seconds["landmarks_held_out.build_reference_skull"] = time.perf_counter() - t
     info["sample_held_out"] = landmark_errors(
-        detect_landmarks(skulls["sample"], field_of_view=fovs["sample"], atlas=from_chus), refs["sample"])
+        detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=from_planning), sample_ref)
     info["sample_in_sample"] = landmark_errors(
-        detect_landmarks(skulls["sample"], field_of_view=fovs["sample"], atlas=shipped), refs["sample"])
+        detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=load_atlas()), sample_ref)
     info["note"] = ("references placed by the same written rules on both heads (scripts/place_vhf_landmarks.py, "
                     "scripts/place_chus082_landmarks.py); landmarks undefined in a reference are not compared")
     return seconds, info
@@ -403,6 +397,9 @@ def bench_planning_ct(folder: Path) -> tuple[dict[str, float], dict]:
                                  "within_2_5mm_pct": m["within_2_5mm_pct"],
                                  "truth_within_2_5mm_pct": m["truth_to_reconstruction"]["within_2_5mm_pct"],
                                  "face_region_estimated": m["face_region"]["estimated"]}  # fmt: skip
+    print("automatic landmarks held out (leave-one-out on the sample and rt-head-chus082) ...")
+    held_seconds, info["landmarks_held_out"] = bench_landmarks_held_out(case)
+    seconds.update(held_seconds)
     return seconds, info
 
 
@@ -526,9 +523,6 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         print("the real planning CT (rt-head-chus082), fully automatic ...")
         pl_seconds, pl_info = bench_planning_ct(planning)
         seconds.update(pl_seconds)
-        print("automatic landmarks held out (leave-one-out on the sample and rt-head-chus082) ...")
-        ho_seconds, pl_info["landmarks_held_out"] = bench_landmarks_held_out(data)
-        seconds.update(ho_seconds)
     print("the whole chain on the DICOM series, one case ...")
     ch_seconds, ch_ratios, ch_info = bench_case_to_report(dicom, repeat)
     seconds.update(ch_seconds)

@@ -94,15 +94,15 @@ def test_the_held_out_reference_lies_on_this_skull_and_validates(planning_case, 
 
 
 def test_automatic_landmarks_on_a_head_the_reference_skull_was_not_built_from(planning_case):
-    """The held-out figure: the shipped reference skull carries only the sample's landmarks. Measured 3.73 mm mean,
-    2.49 mm median, 11.7 mm max over 28 landmarks (go_L and sbm2 worst); the target of mean 2 / max 6 mm is not
+    """The held-out figure: the shipped reference skull carries only the sample's landmarks. Measured 3.60 mm mean,
+    2.39 mm median, 11.7 mm max over 28 landmarks (go_L and sbm2 worst); the target of mean 2 / max 6 mm is not
     reached. The bound guards against regressions."""
+    from facerecon.bench import landmark_errors
     from facerecon.fitting.landmarks import read_markups
     from facerecon.resources import resource_path
 
     ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
-    errors = {n: float(np.linalg.norm(lm.point_lps - ref[n])) for n, lm in planning_case.landmarks.items()
-              if lm.point_lps is not None and n in ref}  # fmt: skip
-    assert len(errors) >= 25
-    assert np.mean(list(errors.values())) < 4.5, errors
-    assert np.median(list(errors.values())) < 3.0, errors
+    e = landmark_errors(planning_case.detection, ref)  # what `facerecon bench` reports
+    assert e["compared"] >= 25
+    assert e["mean_mm"] < 4.5, e["errors_mm"]
+    assert e["median_mm"] < 3.0, e["errors_mm"]
