@@ -404,6 +404,7 @@ def _hints_and_targets(hb: HintBase, base: Mesh, guides: Guides | None, hints: H
 
 FOLD_DEG = 60.0  # a triangle turned further than this against the template is a fold
 LET_GO = (1, 2, 3, 4, 6, 8, 12, 16)  # how many of the pairs nearest the folds are approximated, in turn
+UNFOLD_ROUNDS = 3  # searches from the folds left
 SMOOTHING_MM = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 NOT_HONOURED_MM = 1.0
 
@@ -427,6 +428,9 @@ def _reused_smoothing(reuse: dict[str, Any] | None, names: list[str]) -> np.ndar
     """Per pair, the smoothing an earlier fit's fold report gave (None when it let nothing go)."""
     if not reuse or not reuse.get("approximated"):
         return None
+    per_pair = reuse.get("smoothing_by_pair_mm")
+    if per_pair:
+        return np.array([float(per_pair.get(n, 0.0)) for n in names])
     return np.where(np.isin(names, reuse["approximated"]), float(reuse["smoothing_mm"]), 0.0)
 
 
@@ -456,25 +460,39 @@ def unfold(base: Mesh, src: np.ndarray, dst: np.ndarray, names: list[str], warp:
         return warp, skin, report
     # The fewest pairs let go the least: the pairs nearest the folds first (one, two, ... of them), each with a
     # growing smoothing; the first fold-free warp wins (letting one pair go can fold another place, so every
-    # trial is checked), else the one with the fewest folds.
-    nearest = np.argsort(cKDTree(base.vertices[base.faces[bad]].mean(axis=1)).query(src)[0], kind="stable")
-    best = (int(bad.sum()), warp, skin, 0.0, [])
-    for k in LET_GO:
-        chosen = nearest[:k]
-        let_go = np.zeros(len(src), bool)
-        let_go[chosen] = True
-        for lam in SMOOTHING_MM:
-            trial = ThinPlateWarp(src, dst, names=names, smoothing=np.where(let_go, lam, 0.0))
-            trial_skin = Mesh(trial(base.vertices), base.faces)
-            left = int(_turned(base_normals, trial_skin).sum())
-            if left < best[0]:
-                best = (left, trial, trial_skin, lam, [names[i] for i in chosen])
-            if left == 0:
+    # trial is checked), else the one with the fewest folds. Folds left (or made elsewhere by the pairs let go)
+    # start another round from the pairs nearest them, on top of those already let go (measured: one triangle
+    # was left on rt-head-chus082, normal build, after the first round's 16 pairs).
+    lam_now = np.zeros(len(src))
+    best = (int(bad.sum()), warp, skin, lam_now, bad)
+    for _ in range(UNFOLD_ROUNDS):
+        start = best[0]
+        free = np.flatnonzero(lam_now == 0.0)
+        d = cKDTree(base.vertices[base.faces[bad]].mean(axis=1)).query(src[free])[0]
+        nearest = free[np.argsort(d, kind="stable")]
+        for k in LET_GO:
+            chosen = nearest[:k]
+            for lam in SMOOTHING_MM:
+                smoothing = lam_now.copy()
+                smoothing[chosen] = lam
+                trial = ThinPlateWarp(src, dst, names=names, smoothing=smoothing)
+                trial_skin = Mesh(trial(base.vertices), base.faces)
+                trial_bad = _turned(base_normals, trial_skin)
+                if int(trial_bad.sum()) < best[0]:
+                    best = (int(trial_bad.sum()), trial, trial_skin, smoothing, trial_bad)
+                if not trial_bad.any():
+                    break
+            if best[0] == 0:
                 break
-        if best[0] == 0:
+        if best[0] == 0 or best[0] >= start:
             break
-    bad_left, warp, skin, report["smoothing_mm"], report["approximated"] = best
+        lam_now, bad = best[3], best[4]
+    bad_left, warp, skin, smoothing = best[:4]
+    let = np.flatnonzero(smoothing > 0)
     report["triangles"] = bad_left
+    report["smoothing_mm"] = float(smoothing.max()) if len(let) else 0.0
+    report["approximated"] = [names[i] for i in let]
+    report["smoothing_by_pair_mm"] = {names[i]: float(smoothing[i]) for i in let}
     report["not_honoured"] = _not_honoured(warp, src, dst, names)
     return warp, skin, report
 
