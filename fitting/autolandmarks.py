@@ -13,17 +13,24 @@ Method
    of the skull surface.
 3. **Orientation**: the midsagittal plane of the cranium by mirror ICP
    (:func:`~facerecon.fitting.register.symmetry_plane`), the mandible's own, and the Frankfort horizontal
-   through the transferred porions and the orbitales; reported as the rotation from the scanner axes to the head
-   axes.
-4. **Rules** that the catalogue definitions make geometric are then applied in that frame to the skull surface itself:
-   glabella and pogonion (most anterior on the midline profile), menton (lowest), nasion and supramentale (deepest
-   point of the midline profile between their neighbours), zygion (most lateral on the arch). The other landmarks
-   keep the registration's point.
+   through the porions and orbitales, as their rules (4) place them; reported as the rotation from the scanner axes
+   to the head axes.
+4. **Rules**: the catalogue's definitions, constructed on the skull surface in that frame, as the reference
+   landmarks were placed (`scripts/place_vhf_landmarks.py`): porion (top of the ear canal's opening in a side
+   view), the orbit margins (orbitale, supraorbital, exocanthion; in a view along the orbit's axis), glabella and
+   pogonion (most anterior on the midline profile), menton (lowest), nasion and supramentale (deepest point of the
+   midline profile between their neighbours), zygion (most lateral on the arch), supraglenoid and mastoid from the
+   porion, lateral orbit and inferior malar from the orbit, gonion (:func:`gonial_angle`), sub-M2 at the second
+   molar's station along the alveolar arch. The others keep the registration's point; so does the endocanthion,
+   whose rule only lowers its confidence (see EN_NOT_MOVED). A rule's point more than RULE_MAX_MOVE_MM from the
+   registration's is not taken.
 5. **Confidence** per landmark from how well the reference surface around it found a partner (coverage within 15 mm
    and the residual there), how far it had to be snapped, and for rule landmarks whether the extreme lies inside its
-   search window. A landmark whose surroundings found no partner, or lie outside the scanned box, is **undefined**:
-   the anatomy is not in the scan. So is every mandible landmark when the reference mandible finds no bone of its
-   own (no mandible in the scan); a skull that the reference does not fit at all is an error.
+   search window and how far the rule moved it. A landmark whose surroundings found no partner, or lie outside the
+   scanned box, is **undefined**: the anatomy is not in the scan. So is every mandible landmark when the reference
+   mandible finds no bone of its own (no mandible in the scan), and a frontal eminence squeezed below the bosses'
+   height; a skull that the reference does not fit at all is an error; one whose face finds little bone halves
+   every confidence.
 
 Every landmark carries a one-line reason (the rule used, or the registration figures).
 """
@@ -57,7 +64,7 @@ from facerecon.volume.model import Volume
 from facerecon.volume.progress import Progress, scaled, tick
 
 __all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView",
-           "atlas_from_reference"]
+           "atlas_from_reference", "gonial_angle", "registered_orientation"]
 
 #: Helper points of the reference skull that are not catalogue landmarks.
 HELPERS = ("po_L", "po_R", "cd_L", "cd_R")
@@ -73,11 +80,17 @@ class DetectOptions:
     support_radius_mm: float = 15.0  # neighbourhood whose fit decides a landmark's confidence
     min_coverage: float = 0.25  # below this fraction of partnered neighbourhood, a landmark is undefined
     max_snap_mm: float = 8.0  # a transferred point farther than this from the skull surface is undefined
-    pitches_deg: tuple[float, ...] = (-20.0, 0.0, 20.0)  # starting head pitches (scanner frame)
+    # Starting head pitches (scanner frame), 10 degrees apart: 20 apart, a planning CT with 23 mm of its vault cut
+    # off settled 12 degrees off from every start (the face overlaps only ~20 % on its 3 mm slices).
+    pitches_deg: tuple[float, ...] = (-20.0, -10.0, 0.0, 10.0, 20.0)
     jaw_angles_deg: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0)  # starting jaw openings
     rules: bool = True
     axes_known: bool = True  # the volume's patient axes are trustworthy (false for raw volumes without orientation)
     min_orientation_margin: float = 0.1  # without axes, a half-turn winning by less than this is "ambiguous"
+    # Below this share of the reference face within 3 mm of bone, the registration is in doubt (measured: 0.27-0.43
+    # on the two landmarked heads, 0.18 with 23 mm of a planning CT's vault cut off, 0.05 with 80 mm cut off, where
+    # the fit settles 16 degrees and 17 % in scale off).
+    min_face_overlap: float = 0.1
     scale_range: tuple[float, float] = (0.7, 1.4)  # plausible size of the CT skull against the reference (adults)
     own_partner_mm: float = 3.0  # a sample this close to the other part's fitted surface has no bone of its own
     min_part_support: float = 0.3  # below this share of samples with bone of their own, a part is absent
@@ -309,6 +322,21 @@ def _frame(left: np.ndarray, anterior: np.ndarray, origin: np.ndarray) -> HeadFr
     return HeadFrame(np.asarray(origin, float), left, anterior, np.cross(anterior, left))
 
 
+def registered_orientation(atlas: SkullAtlas, reg: Registration) -> dict[str, Any]:
+    """The head's pose in the scanner as the reference skull's registration gives it (before any landmark rule):
+    the Frankfort horizontal through the reference's porions and orbitales carried into the CT, its midsagittal
+    plane turned by the cranium's fit; pitch, roll and yaw against the scanner's patient axes."""
+    names = ("or_L", "or_R", "po_L", "po_R")
+    p = dict(zip(names, reg.forward(np.array([atlas.landmarks[n] for n in names]), CRANIUM), strict=True))
+    left = reg.cranium.rotation @ np.array([1.0, 0.0, 0.0])
+    frame = _frame(left, 0.5 * (p["or_L"] + p["or_R"] - p["po_L"] - p["po_R"]), np.zeros(3))
+    margin = reg.info["start"]["orientation_margin"]
+    return {**_angles(frame), "from": "the reference skull as registered: its Frankfort horizontal (porions, "
+            "orbitales) and midsagittal plane", "axes": ("from the file (patient axes)" if margin is None else
+            f"unknown in the file: half-turn {reg.info['start']['axis_flips']} chosen, margin {100 * margin:.0f} %"),
+            "jaw_rotation_vs_cranium_deg": reg.info["mandible"]["rotation_vs_cranium_deg"]}  # fmt: skip
+
+
 def _angles(frame: HeadFrame) -> dict[str, float]:
     """Head axes against the scanner's patient axes: pitch (nod, about left-right), roll (about front-back), yaw."""
     L, A, S = frame.left, frame.anterior, frame.superior
@@ -368,14 +396,31 @@ class _Surface:
         d = np.abs(self.h - centre_h)
         return np.nonzero((d[:, 0] <= half[0]) & (d[:, 1] <= half[1]) & (d[:, 2] <= half[2]))[0]
 
-    def cast(self, starts_h: np.ndarray, direction: str) -> np.ndarray:
-        """First skull hits (head coordinates, NaN for misses) of rays from `starts_h` along a frame direction."""
-        hits = self.caster.first_hit(self.frame.point(starts_h), np.tile(self.frame.direction(direction),
-                                                                         (len(starts_h), 1)))  # fmt: skip
+    def cast(self, starts_h: np.ndarray, direction: str | np.ndarray) -> np.ndarray:
+        """First skull hits (head coordinates, NaN for misses) of rays from `starts_h` along a frame direction (a
+        name, or a vector in head coordinates)."""
+        if isinstance(direction, str):
+            d = self.frame.direction(direction)
+        else:
+            d = np.asarray(direction, float) @ np.vstack([self.frame.left, self.frame.anterior, self.frame.superior])
+            d = d / np.linalg.norm(d)
+        starts = np.atleast_2d(starts_h)
+        hits = self.caster.first_hit(self.frame.point(starts), np.tile(d, (len(starts), 1)))
         pts = hits.points(self.mesh)
         out = np.full_like(pts, np.nan)
         out[hits.hit] = self.frame.coords(pts[hits.hit])
         return out
+
+    def side_image(self, s: float, y_range, z_range, res: float = 0.5, reach: float = 100.0):
+        """Rays from the side (`s` = +1 left, -1 right) `reach` mm from the midline towards it, over a (y, z) grid:
+        (ys, zs, hits (Z, Y, 3) head coordinates, depth along the ray (Z, Y), inf for misses)."""
+        ys = np.arange(y_range[0], y_range[1] + 1e-9, res)
+        zs = np.arange(z_range[0], z_range[1] + 1e-9, res)
+        Y, Z = np.meshgrid(ys, zs)
+        hits = self.cast(np.stack([np.full(Y.size, s * reach), Y.ravel(), Z.ravel()], 1), (-s, 0.0, 0.0))
+        hits = hits.reshape(*Y.shape, 3)
+        depth = np.where(np.isfinite(hits[..., 0]), reach - s * hits[..., 0], np.inf)
+        return ys, zs, hits, depth
 
     def front_profile(self, z_lo: float, z_hi: float, y_front: float, *, half_width: float = 0.0,
                       step: float = 0.25) -> np.ndarray:  # fmt: skip
@@ -548,24 +593,37 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     cran = (reg.parts == CRANIUM) & paired
     plane = symmetry_plane(reg.moved[cran], guess_normal=reg.cranium.rotation @ np.array([1.0, 0.0, 0.0]))
     left = plane["normal"]
-    fh_names = ("or_L", "or_R", "po_L", "po_R")
-    if all(status[n] == "defined" for n in fh_names):
-        anterior = 0.5 * (pos["or_L"] + pos["or_R"] - pos["po_L"] - pos["po_R"])
-        fh_source = "Frankfort horizontal through the porions and orbitales"
-    else:
-        anterior = reg.cranium.rotation @ np.array([0.0, -1.0, 0.0])
-        fh_source = "Frankfort horizontal of the reference skull (porions or orbitales undefined)"
-    origin_pt = next((pos[n] for n in ("n", "g", "na") if status[n] == "defined"), reg.moved[cran].mean(0))
-    origin = origin_pt - (origin_pt @ left - plane["d"]) * left
-    frame = _frame(left, anterior, origin)
     jaw_rot = reg.mandible.rotation @ reg.cranium.rotation.T
     mand = (reg.parts == MANDIBLE) & paired
-    if mand.sum() >= 30:
-        mplane = symmetry_plane(reg.moved[mand], guess_normal=jaw_rot @ left)
+    mplane = symmetry_plane(reg.moved[mand], guess_normal=jaw_rot @ left) if mand.sum() >= 30 else None
+
+    def frames(pos, status):
+        fh_names = ("or_L", "or_R", "po_L", "po_R")
+        if all(status[n] == "defined" for n in fh_names):
+            anterior = 0.5 * (pos["or_L"] + pos["or_R"] - pos["po_L"] - pos["po_R"])
+            fh_source = "Frankfort horizontal through the porions and orbitales"
+        else:
+            anterior = reg.cranium.rotation @ np.array([0.0, -1.0, 0.0])
+            fh_source = "Frankfort horizontal of the reference skull (porions or orbitales undefined)"
+        origin_pt = next((pos[n] for n in ("n", "g", "na") if status[n] == "defined"), reg.moved[cran].mean(0))
+        origin = origin_pt - (origin_pt @ left - plane["d"]) * left
+        frame = _frame(left, anterior, origin)
+        if mplane is None:
+            return frame, frame, fh_source, origin
         m_origin = origin - (origin @ mplane["normal"] - mplane["d"]) * mplane["normal"]
-        mframe = _frame(mplane["normal"], jaw_rot @ frame.anterior, m_origin)
-    else:
-        mplane, mframe = None, frame
+        return frame, _frame(mplane["normal"], jaw_rot @ frame.anterior, m_origin), fh_source, origin
+
+    frame, mframe, fh_source, origin = frames(pos, status)
+    caster = RayCaster(skull)
+    vertex_part = _part_of_vertices(skull, reg)
+    if options.rules:
+        # The Frankfort plane runs through the porions and orbitales: their rules first, on copies, and the frame
+        # again through what they found (a registration's orbitale 12 mm off tilts the frame by 5 degrees).
+        # (A second pass moves the frame's points by < 0.3 mm on the two landmarked heads.)
+        trial = [dict(pos), dict(conf), dict(why), dict(status)]
+        _apply_rules(skull, caster, frame, mframe, *trial, vertex_part, only=FRANKFORT_RULES)
+        frame, mframe, fh_source, origin = frames(trial[0], trial[3])
+        fh_source += " (as their rules place them)"
     orientation = {
         "frame": "head axes in LPS: left, anterior, superior (rows); Frankfort horizontal and midsagittal plane",
         "rotation_scanner_to_head": np.vstack([frame.left, frame.anterior, frame.superior]).round(5).tolist(),
@@ -584,15 +642,23 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     t_orient = time.perf_counter() - t
     tick(progress, 0.96, "rules and guides")
     t = time.perf_counter()
-    caster = RayCaster(skull)
     if options.rules:
-        _apply_rules(skull, caster, frame, mframe, pos, conf, why, status)
+        _apply_rules(skull, caster, frame, mframe, pos, conf, why, status, vertex_part)
     if ambiguous:  # after the rules, which rebuild the confidences of the points they move
         for name in conf:
             if status[name] == "defined":
                 conf[name] = round(0.5 * conf[name], 2)
                 why[name] += (f"; the scan has no orientation and the best half-turn fits only {100 * margin:.0f} % "
                               "better than the next: check the axes")
+    _check_bosses(frame, pos, conf, why, status)
+    face = reg.info["start"]["face_overlap_3mm"]
+    if face < options.min_face_overlap:
+        for name in conf:
+            if status[name] == "defined":
+                conf[name] = round(0.5 * conf[name], 2)
+                why[name] += (f"; only {100 * face:.0f} % of the reference skull's face found bone within 3 mm: the "
+                              "registration may have settled wrongly (confidences halved)")
+    orientation["face_overlap_3mm"] = face
     guides, notes = _guides(atlas, reg, skull, caster, frame, pos, status, absent)
     t_rules = time.perf_counter() - t
     catalogue = skull_landmark_ids()
@@ -607,12 +673,51 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
                      orientation, frame, info)  # fmt: skip
 
 
-def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadFrame, pos, conf, why, status) -> None:
-    """Refine the landmarks the catalogue defines as extremes, on the skull surface in the head frame."""
+def _part_of_vertices(skull: Mesh, reg: Registration, near_mm: float = 15.0) -> np.ndarray:
+    """Per CT skull vertex: the part (CRANIUM, MANDIBLE) of the nearest registered reference sample, -1 where
+    none lies within `near_mm`; then a connected piece of the surface that is mostly (> 80 %) mandible is mandible
+    throughout (the mandible of an open mouth is a piece of its own, and its vertices where the registration is a
+    few mm off would otherwise go to the cranium or to neither; a closed mouth joins it to the cranium through the
+    teeth, and then the vertices keep their own labels)."""
+    d, i = cKDTree(reg.moved).query(skull.vertices, distance_upper_bound=near_mm)
+    ok = np.isfinite(d)
+    part = np.where(ok, reg.parts[np.where(ok, i, 0)], -1)
+    if len(skull.faces):
+        piece = np.full(len(skull.vertices), -1)
+        piece[skull.faces.ravel()] = np.repeat(skull.face_regions(), 3)
+        for k in np.unique(piece[piece >= 0]):
+            mine = piece == k
+            if (part[mine] == MANDIBLE).mean() > 0.8:
+                part[mine] = MANDIBLE
+    return part
+
+
+#: A rule's point farther than this from the registration's is not taken (measured: correct moves on the two
+#: landmarked heads are <= 8 mm; failed rules land 15-50 mm away).
+RULE_MAX_MOVE_MM = 15.0
+
+
+#: Why the endocanthion keeps the registration's point although its rule finds the bony point (within 0.5 mm of
+#: both references): along that point's surface normal its skin target crosses the nasal targets. Measured on
+#: rt-head-chus082: the interpolating warp folds 168 triangles instead of 13 and the face's mean |d| is 3.40 mm
+#: instead of 3.08 (normal build); the fit's directions at the medial canthus are for the face-between-landmarks work.
+EN_NOT_MOVED = "its skin target along the rule's surface normal folds the fit (measured on a planning CT)"
+
+#: The rules whose landmarks define the Frankfort frame the other rules work in.
+FRANKFORT_RULES = ("porion", "orbit")
+
+
+def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadFrame, pos, conf, why, status,
+                 vertex_part: np.ndarray, *, only: tuple[str, ...] | None = None) -> None:  # fmt: skip
+    """Refine the landmarks the catalogue defines as extremes or constructions, on the skull surface in the head
+    frame (`only`: just these rule groups)."""
     cs, ms = _Surface(skull, frame, caster), _Surface(skull, mframe, caster)
 
     def ok(*names):
         return all(status.get(n) == "defined" for n in names)
+
+    def run(group):
+        return only is None or group in only
 
     def put(name, result):
         p, quality, text = result
@@ -625,11 +730,27 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
             why[name] += f"; rule not applied ({text.split(': ', 1)[0]}: no extreme inside its window)"
             return
         moved = float(np.linalg.norm(p - pos[name]))
+        if moved > RULE_MAX_MOVE_MM:
+            # A rule that lands this far from the registration has most likely followed other anatomy (an orbit
+            # opening merged with the sinus where the floor is lost); the registration's point is kept, in doubt.
+            conf[name] = round(0.5 * conf[name], 2)
+            why[name] += (f"; rule not applied: its point ({text.split(': ', 1)[0]}) lies {moved:.0f} mm from the "
+                          "registration's, farther than it can be trusted")
+            return
         pos[name] = p
         # Agreement between the rule and the registration supports the point; a large move lowers confidence.
         conf[name] = round(float(np.clip(quality * (0.5 + 0.5 * conf[name]) * np.exp(-((moved / 10.0) ** 2)), 0, 1)),
                            2)  # fmt: skip
         why[name] = f"{text}; {moved:.1f} mm from the registration's point"
+
+    def check(name, result, why_kept):
+        """A rule's point that is not taken: it only tells how far the registration's point is from it."""
+        p, _, text = result
+        if p is None:
+            return
+        apart = float(np.linalg.norm(p - pos[name]))
+        conf[name] = round(float(conf[name] * np.exp(-((max(apart - 2.0, 0.0) / 4.0) ** 2))), 2)
+        why[name] += f"; {apart:.1f} mm from where its rule puts it ({text.split(': ', 1)[0]}), kept: {why_kept}"
 
     def hc(name):
         return cs.frame.coords(pos[name][None])[0]
@@ -637,6 +758,20 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
     def hm(name):
         return ms.frame.coords(pos[name][None])[0]
 
+    sides = (("L", 1.0), ("R", -1.0))
+    for side, s in sides:
+        names = [f"{b}_{side}" for b in ("or", "sci", "ex", "en") if ok(f"{b}_{side}")]
+        if run("orbit") and ok(f"or_{side}", f"sci_{side}"):
+            found = _orbit(cs, s, np.mean([hc(n) for n in names], axis=0))
+            for n in names:
+                if n.startswith("en_"):
+                    check(n, found["en"], EN_NOT_MOVED)
+                else:
+                    put(n, found[n.split("_")[0]])
+        if run("porion") and ok(f"po_{side}"):
+            put(f"po_{side}", _porion(cs, s, hc(f"po_{side}")))
+    if only is not None:
+        return
     # Midline: x = 0 is the symmetry plane (both frames' origins lie on their planes).
     if ok("g"):
         put("g", _most_anterior(cs, hc("g"), 8.0, "glabella: most anterior point of the midline profile between "
@@ -654,13 +789,416 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
         put("b", _deepest(ms, hm("pog"), hm("id"), "supramentale: deepest point, behind the chord pog-id, of the "
                           "anterior envelope of the mandible within 2.5 mm of its midline (so the gap between the "
                           "incisors does not count)", half_width=2.5))  # fmt: skip
-    for side, s in (("L", 1.0), ("R", -1.0)):
+    for side, s in sides:
         if ok(f"zy_{side}"):
             put(f"zy_{side}", _extreme(cs, hc(f"zy_{side}"), (8.0, 10.0, 5.0), (s, 0, 0),
                                        "zygion: most lateral point of the zygomatic arch (10 mm front and back, 5 mm "
                                        "up and down of the registration's point)"))  # fmt: skip
-        # Gonion and mastoid stay with the registration: their definitions need a construction (the angle's
-        # bisector, the process's mid-height) that a lateral-extreme window does not reproduce.
+        if ok(f"po_{side}", f"sg_{side}"):
+            po = hc(f"po_{side}")
+            hit = cs.cast(np.array([s * 100.0, po[1] + 6.0, po[2] + 6.0]), (-s, 0.0, 0.0))[0]
+            put(f"sg_{side}", (None, 0.0, "no bone met") if not np.isfinite(hit[0]) else (
+                cs.frame.point(hit[None])[0], 1.0, "supraglenoid: the lateral skull surface 6 mm in front of and 6 mm "
+                "above the porion (ray from the side)"))
+        if ok(f"po_{side}", f"mp_{side}"):
+            put(f"mp_{side}", _mastoid(cs, s, hc(f"po_{side}")))
+        if ok(f"ex_{side}", f"or_{side}"):
+            ex, orb = hc(f"ex_{side}"), hc(f"or_{side}")
+            if ok(f"lo_{side}"):
+                d = np.array([-s, -1.0, 0.0]) / np.sqrt(2.0)  # from anterolateral
+                hit = cs.cast(np.array([ex[0], ex[1], orb[2] - 10.0]) - 30.0 * d, d)[0]
+                put(f"lo_{side}", (None, 0.0, "no bone met") if not np.isfinite(hit[0]) else (
+                    cs.frame.point(hit[None])[0], 1.0, "lateral orbit: on the vertical line dropped from the lateral "
+                    "orbital margin (through ex), 10 mm below the orbit's lowest margin (or), on the zygoma's "
+                    "anterolateral surface (ray from anterolateral, 45 deg)"))
+            if ok(f"im_{side}"):
+                put(f"im_{side}", _inferior_malar(cs, 0.5 * (orb[0] + ex[0]), orb))
+    if ok("po_L", "po_R", "me"):
+        ear = 0.5 * (hc("po_L") + hc("po_R"))
+        for side, s in sides:
+            if ok(f"go_{side}"):
+                put(f"go_{side}", _gonion(cs, vertex_part == MANDIBLE, s, ear, hc("me")))
+    if ok("po_L", "po_R", "pog") and any(ok(f"sbm2_{side}") for side, _ in sides):
+        # The arch in the mandible's own midsagittal plane, upright in the Frankfort frame.
+        upright = _frame(ms.frame.left, cs.frame.anterior, ms.frame.origin)
+        only_jaw = skull.faces[(vertex_part[skull.faces] == MANDIBLE).all(axis=1)]
+        if len(only_jaw) > 100:
+            mesh = Mesh(skull.vertices, only_jaw)
+            js = _Surface(mesh, upright, RayCaster(mesh))
+            ear_j = 0.5 * (js.frame.coords(pos["po_L"][None])[0] + js.frame.coords(pos["po_R"][None])[0])
+            found = _lower_molar_stations(js, ms.frame, ear_j, js.frame.coords(pos["pog"][None])[0])
+            for side, _ in sides:
+                if ok(f"sbm2_{side}"):
+                    put(f"sbm2_{side}", found[side])
+
+
+#: The frontal bosses lie 20-55 mm above the supraorbital margins (the references' window); a point from the
+#: registration lower than this above them is not a boss.
+MIN_BOSS_HEIGHT_MM = 15.0
+
+
+def _check_bosses(frame: HeadFrame, pos, conf, why, status) -> None:
+    """Undefine a frontal eminence that sits less than MIN_BOSS_HEIGHT_MM above the supraorbital margins: where
+    the scan stops above the brows, the registration squeezes the reference's forehead into what is left."""
+    sci = [frame.coords(pos[n][None])[0][2] for n in ("sci_L", "sci_R") if status.get(n) == "defined"]
+    if not sci:
+        return
+    for name in ("fe_L", "fe_R"):
+        if status.get(name) != "defined":
+            continue
+        above = frame.coords(pos[name][None])[0][2] - float(np.mean(sci))
+        if above < MIN_BOSS_HEIGHT_MM:
+            pos[name], conf[name], status[name] = np.full(3, np.nan), 0.0, "undefined"
+            why[name] = (f"not a frontal boss: the registration's point lies {above:.0f} mm above the supraorbital "
+                         "margins (the bosses lie 20-55 mm above them): the forehead is cut off or squeezed by the fit")
+
+
+def _porion(surf: _Surface, s: float, po_h: np.ndarray):
+    """Porion: the top of the bony external auditory meatus at its lateral opening. In a side view 15 mm around
+    the registration's point, the meatus is the opening (at most 15 mm across, within 5 mm of that point) whose
+    rays go >= 10 mm deeper than the surface around it (median depth 6-10 mm from the centre), or 15 or 20 mm where
+    the shallower opening joins the gap behind the condyle; porion is the first point above the opening's top
+    centre that is back on that surface (within 3 mm of its depth)."""
+    why = ("porion: top of the external auditory meatus at its lateral opening (side view; the opening = rays >= 10 "
+           "mm deeper than the surrounding surface; the first surface point above its top centre)")
+    ys, zs, hits, depth = surf.side_image(s, (po_h[1] - 15.0, po_h[1] + 15.0), (po_h[2] - 15.0, po_h[2] + 15.0))
+    Y, Z = np.meshgrid(ys - po_h[1], zs - po_h[2])
+    r = np.hypot(Y, Z)
+    ring_d = depth[(r > 6) & (r < 10) & np.isfinite(depth)]
+    if len(ring_d) < 20:
+        return None, 0.0, f"{why}: no surface around the registration's point"
+    ring = float(np.median(ring_d))
+
+    def meatus_sized(comp):  # the bony meatus is ~5-10 mm across
+        return np.ptp(Y[comp]) <= 15.0 and np.ptp(Z[comp]) <= 15.0
+
+    # The opening may join the gap behind the condyle; deeper thresholds part them (the canal runs > 20 mm in).
+    hole = None
+    for extra in (10.0, 15.0, 20.0):
+        deep = depth > ring + extra
+        cand = np.where(deep & (r < 5), np.minimum(depth, 1e9), -1.0)
+        if cand.max() < 0:
+            break
+        hole = _opening(deep, np.unravel_index(int(np.argmax(cand)), depth.shape), meatus_sized)
+        if hole is not None:
+            break
+    if hole is None:
+        return None, 0.0, f"{why}: no opening of a meatus's size within 5 mm of the registration's point"
+    top = Z[hole].max()
+    i_col = int(np.argmin(np.abs(Y[0] - Y[hole & (Z == top)].mean())))
+    j = int(np.argmin(np.abs(Z[:, 0] - top)))
+    while j < len(zs) - 1 and not depth[j, i_col] <= ring + 3.0:
+        j += 1
+    if not np.isfinite(hits[j, i_col, 0]):
+        return None, 0.0, f"{why}: no surface above the opening"
+    return surf.frame.point(hits[j, i_col][None])[0], 1.0, why
+
+
+def _mastoid(surf: _Surface, s: float, po_h: np.ndarray):
+    """Mastoid process: the most lateral point, 2-30 mm behind the porion, at the process's mid-height (halfway
+    between the porion and the mastoid tip, the lowest bone 2-30 mm behind and 45-60 mm lateral)."""
+    why = ("mastoid process: the most lateral point (side rays 2-30 mm behind the porion) at the process's "
+           "mid-height, halfway between the porion and the mastoid tip")
+    Y, X = np.meshgrid(np.arange(po_h[1] - 30.0, po_h[1] - 2.0 + 1e-9, 0.5), np.arange(45.0, 60.0 + 1e-9, 0.5))
+    up = surf.cast(np.stack([s * X.ravel(), Y.ravel(), np.full(X.size, po_h[2] - 60.0)], 1), "superior")
+    up = up[np.isfinite(up[:, 2])]
+    if len(up) == 0:
+        return None, 0.0, f"{why}: no mastoid tip found"
+    z_mid = 0.5 * (po_h[2] + up[:, 2].min())
+    ys, _, hits, depth = surf.side_image(s, (po_h[1] - 30.0, po_h[1] - 2.0), (z_mid, z_mid))
+    if not np.isfinite(depth[0]).any():
+        return None, 0.0, f"{why}: no bone at mid-height"
+    # The lateral surface is nearly flat along the process: the middle of the points within 0.5 mm of the most
+    # lateral one (an arg-max alone jumps along that plateau with a degree of frame yaw).
+    top = np.nonzero(depth[0] <= depth[0].min() + 0.5)[0]
+    i = int(top[len(top) // 2])
+    return surf.frame.point(hits[0, i][None])[0], 1.0, f"{why} (tip {po_h[2] - up[:, 2].min():.0f} mm below it)"
+
+
+def _support(surf: _Surface, through_h, d_h, span_h, s_values, back: float = 40.0):
+    """The extreme point along `d_h` of the surface crossed by the lines ``through + s * span`` (head coordinates):
+    rays along -d from `back` mm out; the hit nearest its start. Returns the head-coordinate point or None."""
+    d = np.asarray(d_h, float) / np.linalg.norm(d_h)
+    starts = np.asarray(through_h, float) + np.outer(s_values, span_h) + back * d
+    hits = surf.cast(starts, -d)
+    ok = np.isfinite(hits[:, 0])
+    if not ok.any():
+        return None
+    t = np.where(ok, np.einsum("ij,j->i", starts - np.nan_to_num(hits), d), np.inf)
+    return hits[int(np.argmin(t))]
+
+
+def _opening(deep: np.ndarray, seed: tuple[int, int], plausible) -> np.ndarray | None:
+    """The opening (connected deep rays, holes filled) of a range image around pixel `seed`, inside the view.
+
+    Where thin walls are lost (3 mm slices, or a bone level above them), an opening leaks into the cavities next
+    to it through narrow gaps: it is eroded by 1, 2, 3 pixels until it no longer reaches the view's edge and
+    `plausible(opening)` holds, and grown back inside the deep rays (the opening without what a narrow bridge
+    joined to it). None if no erosion separates it."""
+    for e in (0, 2, 4, 6):
+        core = ndimage.binary_erosion(deep, iterations=e) if e else deep
+        labels, _ = ndimage.label(core)
+        if labels[seed] == 0:
+            continue
+        comp = labels == labels[seed]
+        if e:
+            comp = ndimage.binary_dilation(comp, iterations=e) & deep
+        comp = ndimage.binary_fill_holes(comp)
+        if not (comp[0].any() or comp[-1].any() or comp[:, 0].any() or comp[:, -1].any()) and plausible(comp):
+            return comp
+    return None
+
+
+def _orbit(surf: _Surface, s: float, centre_h: np.ndarray) -> dict[str, tuple]:
+    """The orbit's margin crests: or, sci, en, ex (each (point LPS or None, quality, reason)).
+
+    The opening: a view along the orbit's axis (posterior, turned 20 deg medially), 80 x 64 mm around the
+    registration's orbit centre; the opening is the connected region around the centre whose rays go >= 20 mm
+    deeper than the shallowest 2 % (brow and cheek), holes filled; the margin = hits just outside it. or / sci: in
+    parasagittal sections 1 mm apart across the middle third of the opening's width, the crest is the extreme point
+    towards anterior-superior (lower margin) or anterior-inferior (upper margin); or = the lowest lower crest, sci =
+    the highest upper crest. ex: the most anterior point of the lateral rim at the opening's mid-height; en: the
+    extreme point towards anterior-lateral (45 deg) of the medial rim there.
+    """
+    a = np.radians(20.0)
+    d = np.array([-s * np.sin(a), -np.cos(a), 0.0])  # into the orbit
+    u_ax = np.array([np.cos(a), -s * np.sin(a), 0.0])  # across the view (towards the left for both sides)
+    us, vs = np.arange(-40.0, 40.0 + 1e-9, 0.5), np.arange(-32.0, 32.0 + 1e-9, 0.5)
+    U, V = np.meshgrid(us, vs)
+    starts = centre_h + U.ravel()[:, None] * u_ax + V.ravel()[:, None] * np.array([0.0, 0.0, 1.0]) - 60.0 * d
+    hits = surf.cast(starts, d).reshape(*U.shape, 3)
+    t = np.where(np.isfinite(hits[..., 0]), np.einsum("ijk,k->ij", np.nan_to_num(hits) - starts.reshape(
+        *U.shape, 3), d), np.inf)  # fmt: skip
+    fail = "orbit: no opening found around the registration's orbit centre"
+    if not np.isfinite(t).any():
+        return dict.fromkeys(("or", "sci", "ex", "en"), (None, 0.0, fail))
+    deep = t > np.percentile(t[np.isfinite(t)], 2) + 20.0
+
+    def orbit_sized(comp):  # width, height (mm) of an adult orbit: ~40 x 35 mm
+        rows, cols = np.nonzero(comp.any(axis=1))[0], np.nonzero(comp.any(axis=0))[0]
+        return 0.5 * np.ptp(cols) < 55.0 and 0.5 * np.ptp(rows) < 48.0
+
+    comp = _opening(deep, (np.argmin(np.abs(vs)), np.argmin(np.abs(us))), orbit_sized)
+    if comp is None:
+        return dict.fromkeys(("or", "sci", "ex", "en"), (None, 0.0, "orbit: no opening around the registration's "
+                                                          "orbit centre of an orbit's size inside the 80 x 64 mm "
+                                                          "view"))
+    rim = hits[ndimage.binary_dilation(comp) & ~deep]  # not the deep rays a bridge cut off: they end in a cavity
+    rim = rim[np.isfinite(rim[:, 0])]
+    x0, x1 = rim[:, 0].min(), rim[:, 0].max()
+    zc = 0.5 * (rim[:, 2].min() + rim[:, 2].max())
+    lower, upper = [], []
+    for x in np.arange(x0 + (x1 - x0) / 3, x1 - (x1 - x0) / 3 + 1e-9, 1.0):
+        near = rim[np.abs(rim[:, 0] - x) < 1.0]
+        lo_, hi_ = near[near[:, 2] < zc], near[near[:, 2] > zc]
+        sv = np.arange(-8.0, 8.0 + 1e-9, 0.25)
+        if len(lo_):
+            q = lo_[np.argmin(lo_[:, 2])]
+            p = _support(surf, [x, q[1], q[2]], [0, 1, 1], np.array([0, -1, 1]) / np.sqrt(2), sv)
+            if p is not None:
+                lower.append(p)
+        if len(hi_):
+            q = hi_[np.argmax(hi_[:, 2])]
+            p = _support(surf, [x, q[1], q[2]], [0, 1, -1], np.array([0, -1, -1]) / np.sqrt(2), sv)
+            if p is not None:
+                upper.append(p)
+    out = {}
+    pt = surf.frame.point
+    text = "orbit margin in the view along its axis (posterior, 20 deg medially)"
+    out["or"] = (pt(min(lower, key=lambda p: p[2])[None])[0], 1.0, f"orbitale: the lowest crest of the lower margin "
+                 f"(extreme towards anterior-superior in parasagittal sections across its middle third; {text})") \
+        if lower else (None, 0.0, "no lower margin crest")
+    out["sci"] = (pt(max(upper, key=lambda p: p[2])[None])[0], 1.0, "supraorbital: the highest crest of the upper "
+                  f"margin (extreme towards anterior-inferior in parasagittal sections; {text})") \
+        if upper else (None, 0.0, "no upper margin crest")
+    half = 0.5 * (x0 + x1)
+    band = np.abs(rim[:, 2] - zc) < 3.0
+    lateral, medial = rim[band & (s * (rim[:, 0] - half) > 0)], rim[band & (s * (rim[:, 0] - half) < 0)]
+    ex = en = None
+    if len(lateral):
+        lat = lateral[np.argmax(s * lateral[:, 0])]
+        ex = _support(surf, [lat[0], lat[1], zc], [0, 1, 0], [s, 0, 0], np.arange(-10.0, 6.0 + 1e-9, 0.25))
+    if len(medial):
+        med = medial[np.argmin(s * medial[:, 0])]
+        en = _support(surf, [med[0], med[1], zc], np.array([s, 1, 0]) / np.sqrt(2), np.array([s, -1, 0]) /
+                      np.sqrt(2), np.arange(-8.0, 8.0 + 1e-9, 0.25))  # fmt: skip
+    out["ex"] = (None, 0.0, "no lateral rim") if ex is None else (
+        pt(ex[None])[0], 1.0, f"exocanthion (bony): the most anterior point of the lateral rim at the opening's "
+        f"mid-height ({text})")
+    out["en"] = (None, 0.0, "no medial rim") if en is None else (
+        pt(en[None])[0], 1.0, f"endocanthion (bony): the extreme point towards anterior-lateral (45 deg) of the "
+        f"medial rim at the opening's mid-height ({text})")
+    return out
+
+
+def _inferior_malar(surf: _Surface, x: float, orb_h: np.ndarray):
+    """Inferior malar: in the parasagittal section `x`, the lower end of the cheekbone's anterior surface below the
+    orbit: of the continuous run of front-facing bone (front rays that meet bone no more than 12 mm behind
+    orbitale) ending highest below the orbit, the extreme point towards anterior-inferior (45 deg)."""
+    why = ("inferior malar: in the parasagittal section midway between or and ex, the lower end of the cheekbone's "
+           "anterior surface (the extreme point towards anterior-inferior of the continuous front-facing bone below "
+           "the orbit)")
+    z = np.arange(orb_h[2] - 40.0, orb_h[2] - 4.0 + 1e-9, 0.25)
+    prof = surf.cast(np.stack([np.full_like(z, x), np.full_like(z, orb_h[1] + 40.0), z], 1), "posterior")
+    front = np.isfinite(prof[:, 1]) & (np.nan_to_num(prof[:, 1], nan=-1e9) > orb_h[1] - 12.0)
+    labels, n = ndimage.label(front)
+    if n == 0:
+        return None, 0.0, f"{why}: no front-facing bone below the orbit"
+    top = max(range(1, n + 1), key=lambda k: z[labels == k].max())
+    seg = prof[labels == top]
+    k = int(np.argmax(seg[:, 1] - seg[:, 2]))
+    return surf.frame.point(seg[k][None])[0], 1.0, why
+
+
+#: Mean mesio-distal crown widths of the lower permanent teeth, central incisor to second molar (mm; Wheeler's
+#: Dental Anatomy, 9th ed., Table 1-1): the second molar's centre lies their sum to M1 plus half of M2 along the arch.
+LOWER_CROWN_WIDTHS_MM = {"I1": 5.0, "I2": 5.5, "C": 7.0, "PM1": 7.0, "PM2": 7.0, "M1": 11.0, "M2": 10.5}
+
+
+def _lower_molar_stations(surf: _Surface, jaw: HeadFrame, ear_h: np.ndarray, pog_h: np.ndarray) -> dict[str, tuple]:
+    """Sub M2 on each side (point LPS or None, quality, reason), on the mandible alone (`surf`, a frame upright in
+    Frankfort with the mandible's midsagittal plane).
+
+    The alveolar arch: a height map of the mandible from above (heights more than 5 mm over the front of the arch,
+    i.e. coronoids and condyles, left out); along radial lines from a point 45 mm in front of the porions every
+    degree, the crest is the highest point; r(theta) of both sides (mirrored) is one 4th-degree polynomial, so the
+    arch is symmetric. The second molar's station lies the mean crown widths I1..M1 + M2/2 along it from the
+    midline; sbm2 is on the buccal surface of the body there, midway between the crest and the lower border.
+    """
+    from scipy.interpolate import RegularGridInterpolator
+
+    why = ("sub M2: on the buccal surface of the mandibular body midway between the alveolar crest and the lower "
+           "border, at the second molar's station along the arch (crest curve of a height map from above, "
+           "symmetric fit; the mean crown widths I1..M1 + M2/2 from the midline, Wheeler)")
+    none = {side: (None, 0.0, f"{why}: no alveolar arch found") for side in ("L", "R")}
+    xs = np.arange(-55.0, 55.0 + 1e-9, 0.5)
+    ys = np.arange(ear_h[1] + 5.0, pog_h[1] + 5.0 + 1e-9, 0.5)
+    if len(ys) < 20:
+        return none
+    X, Y = np.meshgrid(xs, ys)
+    top = pog_h[2] + 80.0
+    hits = surf.cast(np.stack([X.ravel(), Y.ravel(), np.full(X.size, top)], 1), "inferior")
+    z = hits[:, 2].reshape(X.shape)
+    # Heights above the arch's front are rami: measured in the jaw's own frame (`jaw`, turned with the mandible as
+    # registered), where the body's crest runs level even when the mouth is held open (a bite block).
+    lift = np.full(len(hits), np.nan)
+    ok = np.isfinite(hits[:, 0])
+    lift[ok] = jaw.coords(surf.frame.point(hits[ok]))[:, 2]
+    lift = lift.reshape(X.shape)
+    front = lift[(np.abs(X) < 5.0) & (Y > pog_h[1] - 15.0)]
+    if not np.isfinite(front).any():
+        return none
+    z[~(lift <= np.nanmax(front) + 5.0)] = np.nan
+    height = RegularGridInterpolator((ys, xs), z, bounds_error=False, fill_value=np.nan)
+    centre = np.array([0.0, ear_h[1] + 45.0])
+    rs = np.arange(5.0, 65.0, 0.25)
+    th_all, r_all = [], []
+    for sgn in (1.0, -1.0):
+        for th in np.arange(0.0, 91.0, 1.0):
+            dv = np.array([sgn * np.sin(np.radians(th)), np.cos(np.radians(th))])
+            zz = height((centre + rs[:, None] * dv)[:, ::-1])
+            if np.isfinite(zz).sum() > 4:
+                th_all.append(th)
+                r_all.append(rs[int(np.nanargmax(zz))])
+    if len(th_all) < 30:
+        return none
+    coef = np.polyfit(th_all, r_all, 4)
+    th = np.arange(0.0, max(th_all) + 1e-9, 0.25)
+    r = np.polyval(coef, th)
+    station = sum(list(LOWER_CROWN_WIDTHS_MM.values())[:-1]) + 0.5 * LOWER_CROWN_WIDTHS_MM["M2"]
+    out = {}
+    for side, s in (("L", 1.0), ("R", -1.0)):
+        xy = centre + r[:, None] * np.stack([s * np.sin(np.radians(th)), np.cos(np.radians(th))], 1)
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+        if arc[-1] < station:
+            out[side] = (None, 0.0, f"{why}: the arch found is shorter ({arc[-1]:.0f} mm) than the station")
+            continue
+        i = min(int(np.searchsorted(arc, station)), len(arc) - 2)
+        tangent = (xy[i + 1] - xy[i]) / np.linalg.norm(xy[i + 1] - xy[i])
+        normal = np.array([tangent[1], -tangent[0]])
+        normal = normal if normal[0] * s > 0 else -normal
+        offs = np.arange(-4.0, 4.0 + 1e-9, 0.25)
+        zz = height((xy[i] + offs[:, None] * normal)[:, ::-1])
+        if not np.isfinite(zz).any():
+            out[side] = (None, 0.0, f"{why}: no crest at the station")
+            continue
+        k = int(np.nanargmax(zz))
+        crest = np.array([*(xy[i] + offs[k] * normal), zz[k]])
+        below = surf.cast(np.array([crest[0], crest[1], crest[2] - 80.0]), "superior")[0]
+        if not np.isfinite(below[2]) or below[2] >= crest[2]:
+            out[side] = (None, 0.0, f"{why}: no lower border below the crest")
+            continue
+        mid = np.array([crest[0], crest[1], 0.5 * (crest[2] + below[2])])
+        hit = surf.cast(mid + 25.0 * np.array([*normal, 0.0]), np.array([-normal[0], -normal[1], 0.0]))[0]
+        out[side] = (None, 0.0, f"{why}: no buccal surface") if not np.isfinite(hit[0]) else (
+            surf.frame.point(hit[None])[0], 1.0, why)
+    return out
+
+
+def gonial_angle(side_view: np.ndarray, menton: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The constructed gonion in a side view of one half of the mandible: `side_view` (N, 2) points as (anterior,
+    superior) mm, `menton` (2,) the same way. Returns (angle point (2,), gonial angle in degrees) or None.
+
+    The posterior-ramus tangent is the longest edge of the outline's convex hull facing backwards; the lower-border
+    tangent runs through menton and the border point more than 25 mm behind it that it reaches at the smallest
+    upward slope (the mandibular plane Go-Me). The tangents meet behind and below the angle; the bisector of their
+    angle, drawn from there into the bone, meets the outline at the angle point. (The outline point farthest along
+    the bisector's direction, the other reading, jumps between the two ends of a flat stretch of the angle with a
+    degree of head tilt: 6 mm on the sample turned by 20 degrees.)
+    """
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(side_view)
+    centre = side_view.mean(0)
+    best = None
+    for a, b in hull.simplices:
+        e = side_view[b] - side_view[a]
+        nrm = np.array([e[1], -e[0]]) / np.linalg.norm(e)
+        nrm = nrm if nrm @ (side_view[a] - centre) >= 0 else -nrm
+        if nrm[0] < -0.5 and (best is None or np.linalg.norm(e) > best[0]):
+            best = (float(np.linalg.norm(e)), nrm, side_view[a])
+    back = side_view[side_view[:, 0] < menton[0] - 25.0]
+    if best is None or len(back) == 0:
+        return None
+    k = int(np.argmin((back[:, 1] - menton[1]) / (menton[0] - back[:, 0])))
+    e = (back[k] - menton) / np.linalg.norm(back[k] - menton)
+    n_low = np.array([e[1], -e[0]])
+    n_low = n_low if n_low[1] < 0 else -n_low
+    corner = np.linalg.solve(np.array([best[1], n_low]), [best[1] @ best[2], n_low @ menton])
+    into = -(best[1] + n_low)
+    into /= np.linalg.norm(into)
+    ring = side_view[hull.vertices]
+    point, t_best = None, np.inf
+    for a, b in zip(ring, np.roll(ring, -1, axis=0), strict=True):
+        M = np.array([into, a - b]).T
+        if abs(np.linalg.det(M)) < 1e-9:
+            continue
+        t, u = np.linalg.solve(M, a - corner)
+        if t > 0 and 0.0 <= u <= 1.0 and t < t_best:
+            point, t_best = a + u * (b - a), t
+    if point is None:
+        return None
+    return point, 180.0 - float(np.degrees(np.arccos(np.clip(best[1] @ n_low, -1.0, 1.0))))
+
+
+def _gonion(surf: _Surface, mandible: np.ndarray, s: float, ear_h: np.ndarray, me_h: np.ndarray):
+    """Gonion (see :func:`gonial_angle`) in the side view of the mandible's half in the Frankfort frame: the most
+    lateral mandible point within 5 mm of the angle point in that view."""
+    why = ("gonion: in the side view of the mandible (Frankfort frame; the half lateral of 35 mm, 5-80 mm in front "
+           "of and 20-95 mm below the porions), where the bisector of the posterior-ramus tangent and the "
+           "lower-border tangent through menton, from their intersection, meets the outline; the most lateral point "
+           "within 5 mm of it")
+    h = surf.h - ear_h * np.array([0.0, 1.0, 1.0])
+    m = mandible & (s * h[:, 0] > 35.0) & (h[:, 1] > 5.0) & (h[:, 1] < 80.0) & (h[:, 2] < -20.0) & (h[:, 2] > -95.0)
+    if m.sum() < 50:
+        return None, 0.0, f"{why}: too little of the mandible in the side window ({int(m.sum())} vertices)"
+    p2 = h[m][:, 1:]
+    found = gonial_angle(p2, (me_h - ear_h * np.array([0.0, 1.0, 1.0]))[1:])
+    if found is None:
+        return None, 0.0, f"{why}: no ramus, lower border or angle in the side window"
+    near = np.nonzero(m)[0][np.linalg.norm(p2 - found[0], axis=1) < 5.0]
+    k = near[int(np.argmax(s * surf.h[near, 0]))]
+    return surf.v[k], 1.0, f"{why} (gonial angle {found[1]:.0f} deg)"
 
 
 def _guides(atlas: SkullAtlas, reg: Registration, skull: Mesh, caster: RayCaster, frame: HeadFrame, pos, status,

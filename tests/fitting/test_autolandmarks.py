@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from facerecon.bench import coarser_copy, turned_copy
 from facerecon.cli import main
-from facerecon.fitting.autolandmarks import DetectOptions, FieldOfView, detect_landmarks
+from facerecon.fitting.autolandmarks import DetectOptions, FieldOfView, detect_landmarks, gonial_angle
 from facerecon.fitting.landmarks import LandmarkError, read_markups, skull_landmark_ids
 from facerecon.fitting.register import (
     Similarity,
@@ -87,6 +87,29 @@ def test_nonrigid_follows_a_smooth_bulge(cranium_points):
     near = bulge > 2.0
     assert np.median(info["residual_mm"][near]) < 1.0
     assert np.median(np.linalg.norm(moved - dst, axis=1)[near]) < 2.0
+
+
+def test_the_gonial_angle_point_follows_the_tangents_smoothly():
+    """The constructed gonion of a side view whose angle is a flat stretch between two corners (a chamfer): the
+    bisector from the tangents' intersection meets the chamfer's middle, and a 2 degree turn of the view moves it
+    by well under a millimetre (the outline point farthest along the bisector's direction would jump from one end
+    of the 9 mm chamfer to the other)."""
+    ramus = np.stack([np.zeros(40), np.linspace(-10.0, 30.0, 40)], 1)  # posterior border, y = 0, up to the condyle
+    border = np.stack([np.linspace(10.0, 70.0, 60), np.linspace(-20.0, -30.0, 60)], 1)  # down to menton
+    chamfer = np.stack([np.linspace(0.0, 10.0, 12), np.linspace(-10.0, -20.0, 12)], 1)
+    inside = np.stack(np.meshgrid(np.linspace(5, 60, 12), np.linspace(-12, 25, 10)), -1).reshape(-1, 2)
+    view = np.vstack([ramus, border, chamfer, inside])
+    menton = np.array([70.0, -30.0])
+    point, angle = gonial_angle(view, menton)
+    # Tangents x = 0 and the border line meet at (0, -18.3); the bisector from there meets the chamfer at
+    # (4.5, -14.5), near its middle; the angle between the tangents is 90 + atan(1/6) = 99.5 degrees.
+    assert np.linalg.norm(point - [4.51, -14.51]) < 0.3, point
+    assert abs(angle - 99.5) < 0.5
+    for deg in (-2.0, 2.0):
+        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        R = np.array([[c, -s], [s, c]])
+        turned, _ = gonial_angle(view @ R.T, R @ menton)
+        assert np.linalg.norm(turned - R @ point) < 0.8, (deg, turned, R @ point)
 
 
 def test_field_of_view():
@@ -241,10 +264,14 @@ def test_missing_parts_are_undefined_or_refused(atlas):
     undefined = {n for n, s in zip(det.landmarks.names, det.landmarks.status, strict=True) if s == "undefined"}
     assert undefined == set(MANDIBLE_LANDMARKS) & set(skull_landmark_ids())
     assert "no mandible" in det.reasons["pog"] and "lower_cej" not in det.guides
-    # The cranium is all there: its landmarks are placed where the reference has them (rules may move the extreme
-    # ones to this skull's own extremes, a few mm).
-    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n]) for n in ("tr", "sd", "or_L", "sg_R", "mp_L")]
+    # The cranium is all there: the landmarks no rule refines are placed where the reference has them; those the
+    # rules construct (orbit margins, porion and what hangs on it) follow this skull's own anatomy, which is not
+    # the sample's: they land up to ~8 mm from where the sample's placements were mapped onto it (measured: sci_L
+    # 7.7 mm, mp_L 5.1, lo_R 3.6, or_L 1.7, sg_R 1.8), but on the same structure.
+    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n]) for n in ("tr", "sd", "a", "na", "fe_L")]
     assert max(err) < 2.0
+    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n]) for n in ("or_L", "sg_R", "mp_L", "lo_R", "sci_L")]
+    assert max(err) < 10.0
     jaw_only = Mesh(atlas.mesh.vertices, faces[(atlas.part[faces] == MANDIBLE).all(1)])
     with pytest.raises(LandmarkError, match="does not fit|no cranium"):
         detect_landmarks(jaw_only, atlas=atlas)
