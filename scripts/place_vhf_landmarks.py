@@ -44,6 +44,7 @@ from scipy import ndimage
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
+from facerecon.fitting.autolandmarks import gonial_angle
 from facerecon.fitting.landmarks import LandmarkSet, skull_landmark_ids, write_markups
 from facerecon.fitting.register import symmetry_plane
 from facerecon.volume.files import atomic_write_bytes
@@ -74,8 +75,8 @@ class Scene:
     field: np.ndarray
 
     @classmethod
-    def build(cls, volume: Volume) -> tuple[Scene, dict]:
-        surfaces = extract_surfaces(volume)
+    def build(cls, volume: Volume, bone_hu: float | None = None) -> tuple[Scene, dict]:
+        surfaces = extract_surfaces(volume, bone_hu=bone_hu)
         level = float(surfaces.thresholds.bone)
         # The same piece rule as extract_surfaces (pieces >= 5 % of the largest), on voxels: blank the others (the
         # wire on the face, calcifications) so that rays do not stop on them.
@@ -734,45 +735,24 @@ class Placer:
                  "15 mm behind pog)")
 
     def place_gonion(self) -> None:
-        """go: needs me (the lower-border tangent runs through it)."""
-        from scipy.spatial import ConvexHull
-
+        """go: needs me (the lower-border tangent runs through it); the construction is the detector's own
+        (:func:`facerecon.fitting.autolandmarks.gonial_angle`), in the side view of the Frankfort frame."""
         F = self.frame
         verts = self.scene.skull.vertices
         L = F.local(verts)
+        me = F.local(self.points["me"])[1:] * np.array([-1.0, 1.0])  # (anterior, superior): y' is posterior
         for side, s in SIDES.items():
             m = (s * L[:, 0] > 35.0) & (L[:, 1] < -5.0) & (L[:, 1] > -80.0) & (L[:, 2] < -20.0) & (L[:, 2] > -95.0)
-            p2 = L[m][:, 1:]
-            hull = ConvexHull(p2)
-            centre = p2.mean(0)
-            edges = []
-            for a, b in hull.simplices:
-                e = p2[b] - p2[a]
-                nrm = unit([e[1], -e[0]])
-                if nrm @ (p2[a] - centre) < 0:
-                    nrm = -nrm
-                edges.append((float(np.linalg.norm(e)), nrm, a, b))
-            ramus = max((e for e in edges if e[1][0] > 0.5), key=lambda e: e[0])
-            # lower-border tangent through menton (the Go-Me mandibular plane): of the border points behind the chin
-            # (> 25 mm behind me), the one that the line from me reaches at the smallest upward slope
-            me = F.local(self.points["me"])[1:]
-            back = p2[p2[:, 0] > me[0] + 25.0]
-            k = int(np.argmin((back[:, 1] - me[1]) / (back[:, 0] - me[0])))
-            e = unit(back[k] - me)
-            n_low = np.array([e[1], -e[0]])
-            n_low = n_low if n_low[1] < 0 else -n_low
-            lower = (0.0, n_low)
-            bis = unit(ramus[1] + lower[1])
-            g2 = p2[hull.vertices[int(np.argmax(p2[hull.vertices] @ bis))]]
+            p2 = L[m][:, 1:] * np.array([-1.0, 1.0])
+            g2, ang = gonial_angle(p2, me)
             near = np.nonzero(m)[0][np.linalg.norm(p2 - g2, axis=1) < 5.0]
             k = near[int(np.argmax(s * L[near, 0]))]
-            ang = 180.0 - np.degrees(np.arccos(np.clip(ramus[1] @ lower[1], -1, 1)))  # between the tangent lines
             self.put(f"go_{side}", verts[k],
-                     "gonion: the angle is found in the side projection (y', z') of the mandible as the outline point "
-                     "extreme along the bisector of the posterior-ramus tangent (convex-hull edge) and the "
-                     f"lower-border tangent through menton (gonial angle {ang:.0f} deg); go = the most lateral "
+                     "gonion: in the side projection (y', z') of the mandible, where the bisector of the "
+                     "posterior-ramus tangent (convex-hull edge) and the lower-border tangent through menton, drawn "
+                     f"from their intersection, meets the outline (gonial angle {ang:.0f} deg); go = the most lateral "
                      "mandible point within 5 mm of it in that projection")
-            self.extra[f"gonion_constructed_{side}_yz"] = [round(float(v), 2) for v in g2]
+            self.extra[f"gonion_constructed_{side}_yz"] = [round(float(-g2[0]), 2), round(float(g2[1]), 2)]
 
     def place_frontal_eminences(self) -> None:
         """fe: the frontal bosses as bulges above a sphere fitted to the forehead.
@@ -1333,10 +1313,12 @@ def write_outputs(P: Placer, res: dict, provenance: dict) -> tuple[dict, dict]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--no-render", action="store_true", help="skip the PNG renders")
+    ap.add_argument("--bone-hu", type=float, help="bone level (HU) instead of extract's own; the committed "
+                    "references record the level they were placed at")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     volume = load_volume(SAMPLE)
-    scene, thresholds = Scene.build(volume)
+    scene, thresholds = Scene.build(volume, args.bone_hu)
     print(f"skull: {scene.skull.n_triangles:,} triangles at bone level {scene.level:.2f} HU")
     P = place_all(scene)
     res = finish(P)
