@@ -22,7 +22,7 @@ import numpy as np
 
 from facerecon.volume.mesh import Mesh
 
-from .autolandmarks import DetectOptions, Registration, register_atlas
+from .autolandmarks import DetectOptions, Registration, register_atlas, registered_orientation
 from .geometry import ClosestPoint
 from .skull_atlas import MANDIBLE, SkullAtlas
 
@@ -82,6 +82,7 @@ def isolate_skull(skull: Mesh, atlas: SkullAtlas, *, axes_known: bool = True, to
         "triangles_kept": int(proper.n_triangles),
         "triangles_other": int(other.n_triangles),
         "other_area_cm2": round(float(other.area()) / 100.0, 1) if other.n_triangles else 0.0,
+        "orientation": registered_orientation(atlas, reg),
         "seconds": round(time.perf_counter() - t0, 2),
     }
     if other.n_triangles:

@@ -190,6 +190,10 @@ def print_extract(record: dict, out: Path, *, preview: bool) -> None:
           f"({flags(th['skin_method'])})")  # fmt: skip
     say(f"skull {record['skull']['triangles']:>8,} triangles at {th['bone_hu']:.0f} {unit} "
           f"({flags(th['bone_method'])})")  # fmt: skip
+    o = record.get("orientation")
+    if o:
+        say(f"head vs scanner axes: pitch {o['pitch_deg']:+.1f}, roll {o['roll_deg']:+.1f}, "
+            f"yaw {o['yaw_deg']:+.1f} deg (reference skull fit; axes {o['axes']})")  # fmt: skip
     left_out = _left_out(record)
     if left_out:
         say(f"left out: {'; '.join(left_out)}")

@@ -100,6 +100,7 @@ def extract_record(case: Case, outputs: dict[str, str], timings: dict[str, float
                        **surfaces.info["parameters"]},  # fmt: skip
         "skin": surfaces.info["skin"],
         "skull": surfaces.info["skull"],
+        "orientation": (surfaces.info["skull"].get("isolation") or {}).get("orientation"),
         "foreign_objects": surfaces.info.get("foreign_objects"),
         "body": surfaces.info.get("body"),
         "outputs": outputs,
