@@ -16,10 +16,12 @@ from facerecon.fitting.landmarks import read_markups
 from facerecon.fitting.reconstruct import folded
 from facerecon.fitting.register import rotation_about
 from facerecon.resources import resource_path
-from facerecon.session import Case, TableChoice, steps
+from facerecon.session import TableChoice
 from facerecon.volume.dicom import write_dicom_series
 from facerecon.volume.formats import write_metaimage
 from facerecon.volume.io import load_volume
+
+from .automatic import frankfort_pitch, run_automatic
 
 SAMPLE = resource_path("samples", "vhf")
 # Measured (mean / max landmark error, mm): tilted 1.8 / 5.4, 3 mm slices 1.55 / 6.7, missing slice 1.28 / 3.7,
@@ -48,10 +50,7 @@ def _variant(name: str, tmp):
 @pytest.fixture(scope="module", params=list(LIMITS))
 def variant(request, tmp_path_factory):
     path, mapping = _variant(request.param, tmp_path_factory.mktemp(request.param))
-    case = Case.open(path, table=TableChoice(sex="F", exclude=("spm2", "sbm2", "ol")))
-    steps.detect(case)
-    steps.fit(case)
-    steps.evaluate(case)
+    case = run_automatic(path, TableChoice(sex="F", exclude=("spm2", "sbm2", "ol")))
     return request.param, case, mapping or (lambda p: p)
 
 
@@ -70,6 +69,23 @@ def test_landmarks_stay_near_the_reference(variant):
     assert np.mean(errors) <= mean_max and np.max(errors) <= max_max, (np.mean(errors), np.max(errors))
     undefined = {n for n, lm in case.landmarks.items() if lm.status == "undefined"}
     assert undefined == ({"tr"} if name == "vault_cut" else set())
+
+
+def test_the_orientation_is_found_and_reported(variant):
+    """The head's pitch from the extraction's registration and from the detected Frankfort horizontal is the pitch
+    of the reference's Frankfort horizontal (its porions and orbitales) moved with the head (+30 tilted)."""
+    import json
+
+    name, case, mapping = variant
+    doc = json.loads((SAMPLE / "skull_landmarks.mrk.json").read_text())
+    reference = read_markups(SAMPLE / "skull_landmarks.mrk.json")
+    po = {k: mapping(np.array(v)[None])[0] for k, v in doc["facerecon"]["porion_lps"].items()}
+    expected = frankfort_pitch(*(mapping(reference[f"or_{k}"][None])[0] for k in ("L", "R")), po["L"], po["R"])
+    detected = case.detection.orientation["pitch_deg"]
+    extracted = case.surfaces.info["skull"]["isolation"]["orientation"]["pitch_deg"]
+    assert abs(detected - expected) < 2.0, (detected, expected)
+    assert abs(extracted - expected) < 4.0, (extracted, expected)
+    assert (abs(expected) > 25.0) == (name == "tilted_30")
 
 
 def test_fit_has_no_folds_and_the_evaluation_runs(variant):
