@@ -853,9 +853,14 @@ def _check_bosses(frame: HeadFrame, pos, conf, why, status) -> None:
                          "margins (the bosses lie 20-55 mm above them): the forehead is cut off or squeezed by the fit")
 
 
+#: How far from the registration's porion the ear canal's opening is looked for (measured: the registration is
+#: up to 8 mm off on a head the reference skull was not built from).
+PORION_SEARCH_MM = 9.0
+
+
 def _porion(surf: _Surface, s: float, po_h: np.ndarray):
     """Porion: the top of the bony external auditory meatus at its lateral opening. In a side view 15 mm around
-    the registration's point, the meatus is the opening (at most 15 mm across, within 5 mm of that point) whose
+    the registration's point, the meatus is the opening (3-15 mm across, within PORION_SEARCH_MM of that point) whose
     rays go >= 10 mm deeper than the surface around it (median depth 6-10 mm from the centre), or 15 or 20 mm where
     the shallower opening joins the gap behind the condyle; porion is the first point above the opening's top
     centre that is back on that surface (within 3 mm of its depth)."""
@@ -870,20 +875,35 @@ def _porion(surf: _Surface, s: float, po_h: np.ndarray):
     ring = float(np.median(ring_d))
 
     def meatus_sized(comp):  # the bony meatus is ~5-10 mm across
-        return np.ptp(Y[comp]) <= 15.0 and np.ptp(Z[comp]) <= 15.0
+        return all(3.0 <= np.ptp(v[comp]) <= 15.0 for v in (Y, Z))
 
     # The opening may join the gap behind the condyle; deeper thresholds part them (the canal runs > 20 mm in).
     hole = None
     for extra in (10.0, 15.0, 20.0):
         deep = depth > ring + extra
-        cand = np.where(deep & (r < 5), np.minimum(depth, 1e9), -1.0)
-        if cand.max() < 0:
-            break
-        hole = _opening(deep, np.unravel_index(int(np.argmax(cand)), depth.shape), meatus_sized)
+        # Each deep region reaching the search disc is tried, the nearest first, until one is of a meatus's size;
+        # from its innermost ray that ends in bone (the canal ends in bone; rays through a gap meet nothing), which
+        # survives the erosions that part it from a neighbouring gap.
+        labels, _ = ndimage.label(deep)
+        seeds = []
+        for k in np.unique(labels[deep & (r < PORION_SEARCH_MM)]):
+            inner = ndimage.distance_transform_edt(labels == k)
+            cand = np.where(np.isfinite(depth) & (r < PORION_SEARCH_MM), inner, 0.0)
+            if cand.max() > 0:
+                seeds.append((float(r[labels == k].min()), np.unravel_index(int(np.argmax(cand)), depth.shape)))
+        for _, seed in sorted(seeds, key=lambda t: t[0]):
+            hole = _opening(deep, seed, meatus_sized)
+            if hole is not None:
+                break
         if hole is not None:
             break
     if hole is None:
-        return None, 0.0, f"{why}: no opening of a meatus's size within 5 mm of the registration's point"
+        return None, 0.0, (f"{why}: no opening of a meatus's size within {PORION_SEARCH_MM:g} mm of the "
+                           "registration's point")
+    # The surface level again around the opening found (the registration's point may be 8 mm off it).
+    rh = np.hypot(Y - Y[hole].mean(), Z - Z[hole].mean())
+    around = depth[(rh > 6) & (rh < 10) & np.isfinite(depth) & ~hole]
+    ring = float(np.median(around)) if len(around) >= 20 else ring
     top = Z[hole].max()
     i_col = int(np.argmin(np.abs(Y[0] - Y[hole & (Z == top)].mean())))
     j = int(np.argmin(np.abs(Z[:, 0] - top)))
