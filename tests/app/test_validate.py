@@ -38,19 +38,21 @@ def test_processes_one_row_per_case_and_failures_kept(cases, tmp_path, capsys):
     with (out / "cases.csv").open() as fh:
         rows = {r["case"]: r for r in csv.DictReader(fh)}
     assert set(rows) == {"caseA", "caseB", "caseC"}
-    # Each case's figures pinned to the values recorded for the sample (reference landmarks: 22.96 % of the face
-    # within 2.5 mm, mean |d| 7.619 mm; automatic landmarks: 24.96 %, 7.625 mm; Rhine & Moore F normal; before the
+    # Each case's figures pinned to the values recorded for the sample (reference landmarks: 22.99 % of the face
+    # within 2.5 mm, mean |d| 7.377 mm; automatic landmarks: 22.71 %, 7.346 mm; Rhine & Moore F normal; before the
+    # gonions were re-placed by the bisector from the tangents' intersection and the detector's rules constructed
+    # the orbit margins, porions, mastoids, gonions and cheek points: 22.96 %, 7.619 and 24.96 %, 7.625; before the
     # skull was told from the spine, the bone level taken from the head and the folds let go: 23.01 %, 8.561 and
     # 24.07 %, 8.702). Float
     # rounding across CPUs and BLAS builds moves them by hundredths (rounding the landmarks to 1e-5 mm moved the
     # headline by 0.02 point); a regression of one point fails.
     assert rows["caseA"]["status"] == "ok" and rows["caseA"]["landmarks"] == "file"
-    assert float(rows["caseA"]["within_2_5mm_pct"]) == pytest.approx(22.96, abs=0.3)
-    assert float(rows["caseA"]["mean_abs_mm"]) == pytest.approx(7.619, abs=0.05)
+    assert float(rows["caseA"]["within_2_5mm_pct"]) == pytest.approx(22.99, abs=0.3)
+    assert float(rows["caseA"]["mean_abs_mm"]) == pytest.approx(7.377, abs=0.05)
     # The same CT without a landmark file: the full automatic pipeline, its landmark caveats in the row.
     assert rows["caseB"]["status"] == "ok" and rows["caseB"]["landmarks"] == "automatic"
-    assert float(rows["caseB"]["within_2_5mm_pct"]) == pytest.approx(24.96, abs=0.3)
-    assert float(rows["caseB"]["mean_abs_mm"]) == pytest.approx(7.625, abs=0.05)
+    assert float(rows["caseB"]["within_2_5mm_pct"]) == pytest.approx(22.71, abs=0.3)
+    assert float(rows["caseB"]["mean_abs_mm"]) == pytest.approx(7.346, abs=0.05)
     assert rows["caseB"]["undefined_landmarks"] == ""
     assert rows["caseC"]["status"] == "error" and "caseC.mha" in rows["caseC"]["error"]
     summary = json.loads((out / "summary.json").read_text())

@@ -28,7 +28,7 @@ from .automatic import frankfort_pitch, run_automatic
 
 REFERENCE = resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json")
 # Measured (mean / max landmark error, mm): tilted 1.66 / 5.4, missing slice 1.66 / 6.6 (en_R, confidence 0.13),
-# vault cut 1.81 / 6.4 (en_R, 0.14); the untilted CT 1.69 / 6.4 (test_clinical.py).
+# vault cut 1.81 / 6.4 (en_R, 0.14); the CT as scanned 1.79 / 6.0 (test_clinical.py).
 VARIANTS = ("tilted_30", "missing_slice", "vault_cut")
 
 
