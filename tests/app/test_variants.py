@@ -1,7 +1,7 @@
 """Scans as they come, derived from the bundled sample: tilted back 30°, 3 mm slices, a missing slice (a DICOM
-series with one file gone), a field of view cutting the vault. Each runs fully automatically — extraction with the
-skull told from the spine, landmarks, fit, evaluation — and the landmarks stay near the sample's reference (moved
-with the head where it was turned)."""
+series with one file gone), a field of view cutting the vault, one cutting the occiput. Each runs fully
+automatically — extraction with the skull told from the spine, landmarks, fit, evaluation — and the landmarks stay
+near the sample's reference (moved with the head where it was turned)."""
 
 from __future__ import annotations
 
@@ -20,13 +20,16 @@ from facerecon.session import TableChoice
 from facerecon.volume.dicom import write_dicom_series
 from facerecon.volume.formats import write_metaimage
 from facerecon.volume.io import load_volume
+from facerecon.volume.surfaces import extract_surfaces
 
 from .automatic import frankfort_pitch, run_automatic
 
 SAMPLE = resource_path("samples", "vhf")
 # Measured (mean / max landmark error, mm): tilted 1.8 / 5.4, 3 mm slices 1.55 / 6.7, missing slice 1.28 / 3.7,
 # vault cut 2.68 / 13.2 (the cut vault leaves the registration less to hold on to: scale 0.967 against 0.996).
-LIMITS = {"tilted_30": (3.0, 8.0), "slices_3mm": (3.0, 8.0), "missing_slice": (3.0, 8.0), "vault_cut": (3.5, 15.0)}
+# Occiput cut (the back 25 mm of the skull out of the scan): 0.91 / 2.6.
+LIMITS = {"tilted_30": (3.0, 8.0), "slices_3mm": (3.0, 8.0), "missing_slice": (3.0, 8.0), "vault_cut": (3.5, 15.0),
+          "occiput_cut": (3.0, 8.0)}
 
 
 def _variant(name: str, tmp):
@@ -43,6 +46,11 @@ def _variant(name: str, tmp):
         files = write_dicom_series(vol, tmp / "series")
         files[100].unlink()
         return tmp / "series", None
+    if name == "occiput_cut":  # the back 25 mm of the skull are not in the scan (rows run backwards, +y)
+        assert vol.direction[1, 1] > 0
+        back = extract_surfaces(vol).skull.vertices[:, 1].max() - 25.0
+        rows = int((back - vol.origin[1]) / vol.spacing[1])
+        return write_metaimage(dataclasses.replace(vol, hu=vol.hu[:, :rows]), tmp / "occiput.mha"), None
     cut = dataclasses.replace(vol, hu=vol.hu[:-60])  # the top 60 mm of the head are not in the scan
     return write_metaimage(cut, tmp / "cut.mha"), None
 
