@@ -33,6 +33,8 @@ TARGETS = {
     "landmarks_after_extract_s_max": 5.0,
     "landmarks_mean_error_mm_max": 3.0,
     "landmarks_max_error_mm_max": 8.0,
+    "held_out_mean_error_mm_max": 2.0,  # automatic landmarks on a head the reference skull was not built from
+    "held_out_max_error_mm_max": 6.0,
     "case_to_report_s_max": 15.0,
     "gui_slice_change_p95_s_max": 0.030,
     "gui_crosshair_all_views_p95_s_max": 0.050,
@@ -606,6 +608,16 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
             print(f"  {build}: folds {b['folds_interpolating']} -> {b['folds_left']} "
                   f"({len(b['not_honoured'])} pairs let go), {b['within_2_5mm_pct']} % within 2.5 mm "
                   f"(true skin -> reconstruction {b['truth_within_2_5mm_pct']} %)")
+        for label, e in pl_info.get("landmarks_held_out", {}).items():
+            if isinstance(e, dict):
+                met = (e["mean_mm"] <= TARGETS["held_out_mean_error_mm_max"]
+                       and e["max_mm"] <= TARGETS["held_out_max_error_mm_max"])  # fmt: skip
+                verdict = (f"mean <= {TARGETS['held_out_mean_error_mm_max']:g}, max <= "
+                           f"{TARGETS['held_out_max_error_mm_max']:g} -> {'met' if met else 'MISSED'}; "
+                           if label.endswith("held_out") else "")  # fmt: skip
+                print(f"landmarks {label}: {e['compared']} compared, mean {e['mean_mm']} mm, median "
+                      f"{e['median_mm']} mm, max {e['max_mm']} mm ({verdict}worst "
+                      f"{', '.join(f'{n} {v[0]} mm conf {v[1]}' for n, v in e['worst'].items())})")  # fmt: skip
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         write_json(json_path, result)
