@@ -244,6 +244,11 @@ def bench_landmarks(repeat: int) -> tuple[dict[str, float], dict]:
     return seconds, info
 
 
+def _worst(errors: dict[str, Any]) -> str:
+    """The worst landmarks of a :func:`landmark_errors` result, as the bench prints them."""
+    return ", ".join(f"{n} {v[0]} mm conf {v[1]}" for n, v in errors["worst"].items())
+
+
 def landmark_errors(det, reference, mapping=lambda p: p) -> dict[str, Any]:
     """Distances of detected landmarks from a reference (landmarks defined in both), the worst three with their
     confidence, and whether confidence tells the bad ones: mean error above and below confidence 0.5."""
@@ -598,7 +603,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     for label, e in lm_info.items():
         if isinstance(e, dict):
             print(f"automatic landmarks vs reference, {label}: mean {e['mean_mm']} mm, max {e['max_mm']} mm "
-                  f"(worst {', '.join(f'{n} {v[0]} mm conf {v[1]}' for n, v in e['worst'].items())})")
+                  f"(worst {_worst(e)})")
     if "skipped" not in pl_info:
         print(f"planning CT: mask found {pl_info['mask_found']} ({pl_info['mask_ml']} ml), couch/holder shells "
               f"{pl_info['couch_and_holder_shells_ml']} ml, bone level {pl_info['bone_hu']} HU, skull "
@@ -616,8 +621,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
                            f"{TARGETS['held_out_max_error_mm_max']:g} -> {'met' if met else 'MISSED'}; "
                            if label.endswith("held_out") else "")  # fmt: skip
                 print(f"landmarks {label}: {e['compared']} compared, mean {e['mean_mm']} mm, median "
-                      f"{e['median_mm']} mm, max {e['max_mm']} mm ({verdict}worst "
-                      f"{', '.join(f'{n} {v[0]} mm conf {v[1]}' for n, v in e['worst'].items())})")  # fmt: skip
+                      f"{e['median_mm']} mm, max {e['max_mm']} mm ({verdict}worst {_worst(e)})")  # fmt: skip
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         write_json(json_path, result)

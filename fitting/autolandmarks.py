@@ -330,11 +330,16 @@ def registered_orientation(atlas: SkullAtlas, reg: Registration) -> dict[str, An
     p = dict(zip(names, reg.forward(np.array([atlas.landmarks[n] for n in names]), CRANIUM), strict=True))
     left = reg.cranium.rotation @ np.array([1.0, 0.0, 0.0])
     frame = _frame(left, 0.5 * (p["or_L"] + p["or_R"] - p["po_L"] - p["po_R"]), np.zeros(3))
-    margin = reg.info["start"]["orientation_margin"]
     return {**_angles(frame), "from": "the reference skull as registered: its Frankfort horizontal (porions, "
-            "orbitales) and midsagittal plane", "axes": ("from the file (patient axes)" if margin is None else
-            f"unknown in the file: half-turn {reg.info['start']['axis_flips']} chosen, margin {100 * margin:.0f} %"),
+            "orbitales) and midsagittal plane", "axes": _axes_text(reg),
             "jaw_rotation_vs_cranium_deg": reg.info["mandible"]["rotation_vs_cranium_deg"]}  # fmt: skip
+
+
+def _axes_text(reg: Registration) -> str:
+    """Where the patient axes came from: the file, or the half-turn the registration chose and by what margin."""
+    margin = reg.info["start"]["orientation_margin"]
+    return ("from the file (patient axes)" if margin is None else
+            f"unknown in the file: half-turn {reg.info['start']['axis_flips']} chosen, margin {100 * margin:.0f} %")
 
 
 def _angles(frame: HeadFrame) -> dict[str, float]:
@@ -615,7 +620,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
 
     frame, mframe, fh_source, origin = frames(pos, status)
     caster = RayCaster(skull)
-    vertex_part = _part_of_vertices(skull, reg)
+    vertex_part = _part_of_vertices(skull, reg) if options.rules else None
     if options.rules:
         # The Frankfort plane runs through the porions and orbitales: their rules first, on copies, and the frame
         # again through what they found (a registration's orbitale 12 mm off tilts the frame by 5 degrees).
@@ -634,9 +639,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
             "normal_lps": mplane["normal"].round(5).tolist(), "d_mm": round(mplane["d"], 2),
             "offset_from_cranial_plane_mm": round(float(origin @ mplane["normal"] - mplane["d"]), 2)},
         "anterior_from": fh_source,
-        "axes": ("from the file (patient axes)" if margin is None else
-                 f"unknown in the file: half-turn {reg.info['start']['axis_flips']} chosen, margin "
-                 f"{100 * margin:.0f} %" + (" (ambiguous: confidences halved)" if ambiguous else "")),
+        "axes": _axes_text(reg) + (" (ambiguous: confidences halved)" if ambiguous else ""),
         "jaw_rotation_vs_cranium_deg": reg.info["mandible"]["rotation_vs_cranium_deg"],
     }  # fmt: skip
     t_orient = time.perf_counter() - t
@@ -796,21 +799,19 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
                                        "up and down of the registration's point)"))  # fmt: skip
         if ok(f"po_{side}", f"sg_{side}"):
             po = hc(f"po_{side}")
-            hit = cs.cast(np.array([s * 100.0, po[1] + 6.0, po[2] + 6.0]), (-s, 0.0, 0.0))[0]
-            put(f"sg_{side}", (None, 0.0, "no bone met") if not np.isfinite(hit[0]) else (
-                cs.frame.point(hit[None])[0], 1.0, "supraglenoid: the lateral skull surface 6 mm in front of and 6 mm "
-                "above the porion (ray from the side)"))
+            put(f"sg_{side}", _first_bone(cs, [s * 100.0, po[1] + 6.0, po[2] + 6.0], (-s, 0.0, 0.0),
+                                          "supraglenoid: the lateral skull surface 6 mm in front of and 6 mm above "
+                                          "the porion (ray from the side)"))  # fmt: skip
         if ok(f"po_{side}", f"mp_{side}"):
             put(f"mp_{side}", _mastoid(cs, s, hc(f"po_{side}")))
         if ok(f"ex_{side}", f"or_{side}"):
             ex, orb = hc(f"ex_{side}"), hc(f"or_{side}")
             if ok(f"lo_{side}"):
                 d = np.array([-s, -1.0, 0.0]) / np.sqrt(2.0)  # from anterolateral
-                hit = cs.cast(np.array([ex[0], ex[1], orb[2] - 10.0]) - 30.0 * d, d)[0]
-                put(f"lo_{side}", (None, 0.0, "no bone met") if not np.isfinite(hit[0]) else (
-                    cs.frame.point(hit[None])[0], 1.0, "lateral orbit: on the vertical line dropped from the lateral "
-                    "orbital margin (through ex), 10 mm below the orbit's lowest margin (or), on the zygoma's "
-                    "anterolateral surface (ray from anterolateral, 45 deg)"))
+                put(f"lo_{side}", _first_bone(cs, np.array([ex[0], ex[1], orb[2] - 10.0]) - 30.0 * d, d,
+                                              "lateral orbit: on the vertical line dropped from the lateral orbital "
+                                              "margin (through ex), 10 mm below the orbit's lowest margin (or), on "
+                                              "the zygoma's anterolateral surface (ray from anterolateral, 45 deg)"))
             if ok(f"im_{side}"):
                 put(f"im_{side}", _inferior_malar(cs, 0.5 * (orb[0] + ex[0]), orb))
     if ok("po_L", "po_R", "me"):
@@ -835,6 +836,12 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
 #: The frontal bosses lie 20-55 mm above the supraorbital margins (the references' window); a point from the
 #: registration lower than this above them is not a boss.
 MIN_BOSS_HEIGHT_MM = 15.0
+
+
+def _first_bone(surf: _Surface, start_h, direction_h, why: str):
+    """A rule's result for the first skull surface met from `start_h` along `direction_h` (head coordinates)."""
+    hit = surf.cast(np.asarray(start_h, float), direction_h)[0]
+    return (surf.frame.point(hit[None])[0], 1.0, why) if np.isfinite(hit[0]) else (None, 0.0, f"{why}: no bone met")
 
 
 def _check_bosses(frame: HeadFrame, pos, conf, why, status) -> None:

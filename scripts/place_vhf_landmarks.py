@@ -44,7 +44,7 @@ from scipy import ndimage
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
-from facerecon.fitting.autolandmarks import gonial_angle
+from facerecon.fitting.autolandmarks import LOWER_CROWN_WIDTHS_MM, gonial_angle
 from facerecon.fitting.landmarks import LandmarkSet, skull_landmark_ids, write_markups
 from facerecon.fitting.register import symmetry_plane
 from facerecon.volume.files import atomic_write_bytes
@@ -195,7 +195,7 @@ ORBIT_YAW_DEG = 20.0
 #: Mean mesio-distal crown widths (mm) of the permanent teeth, central incisor to second molar (Wheeler's Dental
 #: Anatomy, 9th ed., Table 1-1), used to locate the missing second molars along the alveolar arch.
 CROWN_WIDTHS_UPPER = {"I1": 8.5, "I2": 6.5, "C": 7.5, "PM1": 7.0, "PM2": 6.5, "M1": 10.0, "M2": 9.0}
-CROWN_WIDTHS_LOWER = {"I1": 5.0, "I2": 5.5, "C": 7.0, "PM1": 7.0, "PM2": 7.0, "M1": 11.0, "M2": 10.5}
+CROWN_WIDTHS_LOWER = LOWER_CROWN_WIDTHS_MM  # the detector's sub-M2 rule uses the same table
 #: Mean crown heights (mm, cervical line to incisal edge) of unworn central incisors (Wheeler, Table 1-1).
 CROWN_HEIGHT_UPPER_I1 = 10.5
 CROWN_HEIGHT_LOWER_I1 = 9.0
