@@ -8,14 +8,18 @@ level all of it is one connected piece with the skin. It is taken apart by thick
 1. **Thin things** — what a ball of radius `thin_mm` (2.5 mm, at least the largest voxel step) cannot fit into —
    form the mask, the couch's and holders' shells, cables, and the skin's own thin edges (ear rims, nostrils).
    Thin pieces that reach far (more than `wide_mm`, 120 mm: a mask spans the head, a couch shell the field of
-   view) or are dense (their 90th percentile above `dense_hu`, 200 HU: plastic and metal; skin, fat and cartilage
-   read less) are not the patient; the small soft ones are.
+   view), are dense (their 90th percentile above `dense_hu`, 200 HU: plastic and metal; skin, fat and cartilage
+   read less) or stand off the body (most of them more than a thin radius from anything thick: where the mask
+   lies on the skin it counts as thick and cuts the rest of it into pieces) are not the patient; the others are.
 2. **Thick things** — the body's core, eroded by `core_mm` (10 mm) — is one piece per patient; the couch's
    plates and rails (thinner than 20 mm) vanish from it. The body is what lies within `core_mm` of the core,
-   together with the pieces of the rest that touch it and are small and soft (nose, ears, lips, fingers).
+   together with the features beyond that reach: soft pieces touching it that stay within FEATURE_MM (40 mm) of
+   the core's reach (nose, ears, lips, the face's front wherever the core's rounding cut into it; a holder plate
+   or couch reaches further), and dense pieces covered by them (nasal bones, the alveolar rim — not a bite
+   block's outer part standing in the air).
 
-Where the mask lies on the skin it cannot be told from skin by density; there the surface may lie up to the
-mask's thickness outside the skin (the record says when a mask was found, and this).
+Where the mask lies on the skin it cannot be told from skin by density; there the surface lies up to the mask's
+thickness outside the skin, with its perforation pattern (the record says when a mask was found, and this).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ DENSE_HU = 200.0
 MASK_GAP_MM = 15.0
 MASK_MIN_ML = 20.0  # a head mask 2 mm thick over 300 cm2 is 60 ml
 COARSE_MM = 2.0  # the core is found on a grid about this fine (its scale is 10 mm)
+FEATURE_MM = 40.0  # a nose stands 20-35 mm out from the cheeks; a plate or couch reaching further is not the body
 WORK_MM = 2.0  # the whole body step works on a grid no finer than about this
 
 
@@ -105,7 +110,13 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
     # Dense: more than a tenth of the piece above `dense_hu` (its 90th percentile is).
     sizes = np.bincount(labels.ravel(), minlength=n + 1)
     dense = np.bincount(labels[hu > dense_hu], minlength=n + 1) > 0.1 * sizes
-    equipment = (wide | dense)
+    wide[0] = dense[0] = False
+    # Where the mask is pressed on the skin it counts as thick and cuts the rest of it into pieces; those standing
+    # off the body (most of their voxels more than a thin radius from anything thick) are the mask's too. The
+    # body's own thin parts (an ear's or a nostril's rim) grow out of it.
+    off = _edt(~thick, spacing) > thin_r
+    standing_off = np.bincount(labels[off], minlength=n + 1) > 0.5 * sizes
+    equipment = wide | dense | standing_off
     equipment[0] = False
     kept = inside & ~equipment[labels]
     # The core, on a coarser grid: one piece per patient.
@@ -124,14 +135,9 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
     near, around = _fine(from_core <= reach, step, hu.shape), _fine(from_core <= reach + 2 * cspacing.max(), step,
                                                                     hu.shape)  # fmt: skip
     body = kept & near
-    rest = kept & ~near
-    rlabels, rn = ndi.label(rest, structure=np.ones((3, 3, 3), bool))
-    touching = np.zeros(rn + 1, bool)
-    touching[np.bincount(rlabels[around & rest], minlength=rn + 1) > 0] = True  # pieces reaching the body's rim
-    small = _extents_mm(rlabels, rn, spacing) <= wide_mm
-    attach = touching & small
-    attach[0] = False
-    body |= attach[rlabels]
+    attach, features = _features(hu, inside, body, kept & ~near, around, _fine(from_core, step, hu.shape) - reach,
+                                 dense_hu)  # fmt: skip
+    body |= attach
     vox = float(np.prod(spacing)) / 1000.0  # ml per voxel
     # A mask: wide thin pieces lying on the body (most of them within MASK_GAP_MM of its surface); couch and
     # holder shells lie further off.
@@ -150,11 +156,47 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
         "other_wide_thin_ml": round(float(sizes[1:][(wide & ~mask_like)[1:]].sum()) * vox, 1),
         "dense_thin_pieces": int(dense[1:].sum()),
         "dense_thin_ml": round(float(sizes[dense].sum()) * vox, 1),
-        "detached_ml": round(float(np.bincount(rlabels.ravel(), minlength=rn + 1)[1:][~attach[1:]].sum()) * vox, 1),
+        "features_ml": round((features["soft_voxels"] + features["dense_voxels"]) * vox, 1),
+        "detached_ml": round((features["far_soft_voxels"] + features["exposed_dense_voxels"]) * vox, 1),
+        "exposed_dense_ml": round(features["exposed_dense_voxels"] * vox, 1),
         "body_ml": round(float(body.sum()) * vox, 1),
         "seconds": round(time.perf_counter() - t0, 2),
     }
     return body, info
+
+
+def _features(hu: np.ndarray, inside: np.ndarray, body: np.ndarray, rest: np.ndarray, around: np.ndarray,
+              beyond: np.ndarray, dense_hu: float) -> tuple[np.ndarray, dict[str, int]]:  # fmt: skip
+    """Of what lies beyond the core's reach (`rest`; `beyond`: how far past it, mm), the body's own features: nose,
+    ears, lips, the face's front wherever the core's rounding cut into it.
+
+    Soft pieces touching the body's rim (`around`) are kept unless they reach more than FEATURE_MM beyond the core
+    (a holder plate or the couch does; a nose, 20-35 mm out from the cheeks, does not). Dense voxels (above
+    `dense_hu`) are judged apart: bone under the skin (nasal bones, the alveolar rim) is covered, less than half
+    of what borders it is air; a bite block's outer part or a pin stands in the air."""
+    structure = np.ones((3, 3, 3), bool)
+    dense = rest & (hu > dense_hu)
+    soft = rest & ~dense
+    labels, n = ndi.label(soft, structure=structure)
+    touching = np.bincount(labels[around & soft], minlength=n + 1) > 0
+    reach = np.asarray(ndi.maximum(beyond, labels, np.arange(n + 1))) if n else np.zeros(1)
+    keep = touching & (reach <= FEATURE_MM)
+    keep[0] = False
+    out = keep[labels]
+    counts = {"soft_voxels": int(out.sum()), "far_soft_voxels": int((soft & ~out).sum())}
+    dlabels, dn = ndi.label(dense, structure=structure)
+    kept_dense = np.zeros_like(dense)
+    if dn:
+        shell = ndi.binary_dilation(dense, structure=structure) & ~dense
+        owner = ndi.maximum_filter(dlabels, size=3)[shell]  # the dense piece a shell voxel borders (one of them)
+        total = np.bincount(owner, minlength=dn + 1)
+        air = np.bincount(owner[~inside[shell]], minlength=dn + 1)
+        on_body = np.bincount(owner[(body | out)[shell]], minlength=dn + 1)
+        covered = (on_body > 0) & (air < 0.5 * np.maximum(total, 1))
+        covered[0] = False
+        kept_dense = covered[dlabels]
+    counts |= {"dense_voxels": int(kept_dense.sum()), "exposed_dense_voxels": int((dense & ~kept_dense).sum())}
+    return out | kept_dense, counts
 
 
 SHOULDER_RATIO = 1.6  # a slice this much wider than the head is below the neck (shoulders)

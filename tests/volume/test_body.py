@@ -15,16 +15,21 @@ from tests.phantoms import SOFT_HU, Ellipsoid, head_phantom
 MASK_HU, PLATE_HU, BLOCK_HU = -250.0, 100.0, 400.0
 
 
-def _planning_ct():
+def _planning_ct(*, nose: bool = False):
     """The head phantom dressed as in radiotherapy: a perforated thermoplastic mask 2 mm thick lying on the face
     (touching it over the front, 3 mm off elsewhere), a 12 mm holder plate pressed against the back of the head,
-    and a dense bite block sticking 40 mm out of the front."""
+    and a dense bite block sticking 40 mm out of the front; with `nose`, a nose standing 25 mm out of the face
+    above the block, through the mask."""
     ph = head_phantom(spacing=(1.2, 1.2, 1.5), direction=np.eye(3), table=False, debris=False)
     vol = ph.volume
     kk, jj, ii = np.meshgrid(*(np.arange(n) for n in vol.hu.shape), indexing="ij")
     pts = vol.index_to_lps(np.stack([ii, jj, kk], -1).reshape(-1, 3).astype(float)).reshape(*vol.hu.shape, 3)
     hu = vol.hu.astype(float)
     skin = ph.skin
+    if nose:
+        tip = skin.center + np.array([0.0, -skin.axes[1] - 25.0, -5.0])
+        organ = Ellipsoid(tip + np.array([0.0, 27.0, 0.0]), np.array([11.0, 27.0, 20.0]))
+        hu = np.where(organ.distance(pts) < 0, np.maximum(hu, SOFT_HU), hu)
     # The mask: a shell around the skin, its centre 3 mm behind the skin's, so it touches the face.
     mask_in = Ellipsoid(skin.center + np.array([0.0, 3.0, 0.0]), skin.axes + 3.0)
     mask_out = Ellipsoid(mask_in.center, mask_in.axes + 2.0)
@@ -40,7 +45,7 @@ def _planning_ct():
     bar = (np.abs(pts[..., 0] - mouth[0]) < 4) & (np.abs(pts[..., 2] - mouth[2]) < 2) & \
           (pts[..., 1] > mouth[1] - 40) & (pts[..., 1] < mouth[1] + 15)  # fmt: skip
     hu = np.where(bar, BLOCK_HU, hu)
-    return ph, replace(vol, hu=_noisy(hu)), (shell, plate, bar, mask_in)
+    return ph, replace(vol, hu=_noisy(hu)), (shell, plate, bar, mask_in) + ((organ,) if nose else ())
 
 
 def _noisy(hu: np.ndarray) -> np.ndarray:
@@ -73,6 +78,24 @@ def test_mask_holder_and_bite_block_are_left_out(planning):
     # Of the mask what lies on the skin (the front) or in the plate stays, about a tenth.
     share, _ = kept(shell)
     assert share < 0.15
+
+
+def test_the_face_under_a_mask_keeps_its_nose():
+    """The nose lies beyond the core's reach (it is narrower than the core's rounding): it is kept as the body's
+    feature, while the mask standing off the head and the bite block's outer part are not. (The case this rule was
+    made for, a face whose front the mask's pressed parts join to itself all round the head, is the real planning
+    CT's: `tests/app/test_clinical.py` checks its nose.)"""
+    ph, vol, (shell, _, bar, _, organ) = _planning_ct(nose=True)
+    body, info = body_mask(vol, -480.0)
+    pts = vol.index_to_lps(np.argwhere(vol.hu > -480)[:, ::-1] * 1.0)
+    in_nose = (organ.distance(pts) < -1.0) & (ph.skin.distance(pts) > 0)  # its voxels outside the head
+    kept = body[tuple(np.argwhere(vol.hu > -480)[in_nose].T)]
+    assert in_nose.sum() > 2000 and kept.mean() > 0.99
+    head = ph.volume.hu > -480
+    standing_off = shell & ~(organ.distance(
+        vol.index_to_lps(np.argwhere(np.ones(vol.hu.shape, bool))[:, ::-1] * 1.0)).reshape(vol.hu.shape) < 3.0)
+    assert (body & standing_off & ~head).sum() < 0.15 * standing_off.sum()
+    assert (body & bar & ~head).sum() < 0.1 * bar.sum()  # the bar's outer part: the nose does not carry it in
 
 
 def test_the_skin_under_a_mask_lies_on_the_skin(planning):
