@@ -167,6 +167,9 @@ def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return rotation_about(v, float(np.degrees(np.arctan2(np.linalg.norm(v), c))))
 
 
+CRANIUM_COVERS_MM = 4.0  # CT bone this near the rigidly fitted reference cranium is the cranium's
+
+
 def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = DetectOptions(), *,
                    progress: Progress | None = None) -> Registration:  # fmt: skip
     """Fit the reference skull to `skull` (LPS mm): part motions from a few starts, then the smooth field.
@@ -246,23 +249,35 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
     M, Mn = A[Ap == MANDIBLE], An[Ap == MANDIBLE]
     hinge = 0.5 * (atlas.landmarks["cd_L"] + atlas.landmarks["cd_R"])
     axis = atlas.landmarks["cd_L"] - atlas.landmarks["cd_R"]
+    # It is fitted to the CT bone the cranium does not already cover: the reference's teeth and alveolar part
+    # would otherwise settle on the maxilla's (a closed mouth where a bite block holds it open), which matches
+    # them as well as the mandible's own.
+    free = cKDTree(S.apply(C)).query(T, distance_upper_bound=CRANIUM_COVERS_MM)[0] >= CRANIUM_COVERS_MM
+    if free.sum() < 200:
+        free[:] = True
+    Tf, Tfn = T[free], Tn[free]
+    free_tree = cKDTree(Tf)
+    coarse_free = cKDTree(Tf[sub])
     jaws = []
     for angle in options.jaw_angles_deg:
         Rj = rotation_about(axis, -angle)
         J0 = Similarity(1.0, Rj, hinge - Rj @ hinge).then(S)
         # The mandible keeps the cranium's scale: one skull, one size.
-        J, _ = similarity_icp(M, Mn, T[sub], Tn[sub], init=J0, dst_tree=coarse, max_dist=15.0, iterations=15,
-                              scale=S.scale, progress=scaled(progress, 0.45, 0.5))  # fmt: skip
-        jaws.append((_overlap(J, M, Mn, tree, Tn), J, angle))
+        J, _ = similarity_icp(M, Mn, Tf[sub], Tfn[sub], init=J0, dst_tree=coarse_free, max_dist=15.0,
+                              iterations=15, scale=S.scale, progress=scaled(progress, 0.45, 0.5))  # fmt: skip
+        jaws.append((_overlap(J, M, Mn, free_tree, Tfn), J, angle))
     jaws.sort(key=lambda j: -j[0])
-    J, _ = similarity_icp(M, Mn, T, Tn, init=jaws[0][1], dst_tree=tree, max_dist=8.0, iterations=15, scale=S.scale,
-                          progress=scaled(progress, 0.5, 0.55))  # fmt: skip
+    J, _ = similarity_icp(M, Mn, Tf, Tfn, init=jaws[0][1], dst_tree=free_tree, max_dist=8.0, iterations=15,
+                          scale=S.scale, progress=scaled(progress, 0.5, 0.55))  # fmt: skip
     jaw_overlap = _overlap(J, M, Mn, tree, Tn)
     rigid_points = np.where((Ap == MANDIBLE)[:, None], J.apply(A), S.apply(A))
     rigid_normals = np.where((Ap == MANDIBLE)[:, None], J.apply_vectors(An), S.apply_vectors(An))
     t_rigid = time.perf_counter() - t0
+    # Each part pairs with the bone the other's rigid fit does not cover (as the mandible's rigid fit did).
+    jaw_free = cKDTree(J.apply(M)).query(T, distance_upper_bound=CRANIUM_COVERS_MM)[0] >= CRANIUM_COVERS_MM
     moved, nr = nonrigid(rigid_points, rigid_normals, T, Tn, sigmas=options.sigmas_mm, max_dist=options.max_dist_mm,
                          iterations=options.iterations, parts=Ap, dst_tree=tree,
+                         part_targets={MANDIBLE: free, CRANIUM: jaw_free},
                          progress=scaled(progress, 0.55, 1.0))  # fmt: skip
     jaw_rot = J.rotation @ S.rotation.T
     info = {
@@ -514,6 +529,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     reg = registration or register_atlas(atlas, skull, options, progress=scaled(progress, 0.0, 0.92))
     t_reg = time.perf_counter() - t0
     closest = ClosestPoint(skull)
+    vertex_part = _part_of_vertices(skull, reg)
     names = skull_landmark_ids() + [h for h in HELPERS if h in atlas.landmarks.names]
     sample_tree = {p: cKDTree(reg.points[reg.parts == p]) for p in (CRANIUM, MANDIBLE)}
     paired, resid = reg.paired, reg.residual_mm
@@ -567,8 +583,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
             continue
         coverage = float(paired[near].mean()) if len(near) else 0.0
         res = float(np.median(resid[near][paired[near]])) if paired[near].any() else np.inf
-        d, q, _ = closest.query(p[None])
-        snap = float(d[0])
+        q, snap = _snap(closest, p, part, vertex_part, skull.vertices)
         label = "mandible" if part == MANDIBLE else "cranium"
         if inside is not None:
             outside = 1.0 - float(inside(reg.moved[near]).mean()) if len(near) else 0.0
@@ -583,7 +598,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
                          f"{options.support_radius_mm:.0f} mm found a partner of its own, nearest bone {snap:.1f} mm "
                          "away")
             continue
-        pos[name] = q[0] if name not in HELPERS else p
+        pos[name] = q if name not in HELPERS else p
         c = coverage * np.exp(-((res / 3.0) ** 2)) * np.exp(-((snap / 6.0) ** 2))
         conf[name] = round(float(np.clip(c, 0.0, 1.0)), 2)
         status[name] = "defined"
@@ -620,7 +635,6 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
 
     frame, mframe, fh_source, origin = frames(pos, status)
     caster = RayCaster(skull)
-    vertex_part = _part_of_vertices(skull, reg) if options.rules else None
     if options.rules:
         # The Frankfort plane runs through the porions and orbitales: their rules first, on copies, and the frame
         # again through what they found (a registration's orbitale 12 mm off tilts the frame by 5 degrees).
@@ -676,15 +690,38 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
                      orientation, frame, info)  # fmt: skip
 
 
+def _nearest_part(skull: Mesh, reg: Registration, near_mm: float = 15.0) -> np.ndarray:
+    """Per CT skull vertex: the part (CRANIUM, MANDIBLE) of the nearest registered reference sample, -1 where
+    none lies within `near_mm`."""
+    d, i = cKDTree(reg.moved).query(skull.vertices, distance_upper_bound=near_mm)
+    ok = np.isfinite(d)
+    return np.where(ok, reg.parts[np.where(ok, i, 0)], -1)
+
+
+def _snap(closest: ClosestPoint, p: np.ndarray, part: int, vertex_part: np.ndarray,
+          vertices: np.ndarray) -> tuple[np.ndarray, float]:  # fmt: skip
+    """The closest point of the CT skull to a carried landmark `p` of `part`, and how far it is; on the part's
+    own bone: a mandible landmark carried into the gap of an open mouth is nearer the maxilla than the alveolar
+    crest it belongs to (the reference has teeth, the CT may not), and the other way round. Where the closest
+    point lies on the other part's bone, the nearest vertex of its own part is taken."""
+    d, q, _ = closest.query(p[None])
+    own = np.flatnonzero(vertex_part == part)
+    if not len(own):
+        return q[0], float(d[0])
+    j = int(np.argmin(np.linalg.norm(vertices[own] - q[0], axis=1)))
+    if np.linalg.norm(vertices[own[j]] - q[0]) < 2.0:  # on its own part's bone (within a couple of edges)
+        return q[0], float(d[0])
+    k = own[int(np.argmin(np.linalg.norm(vertices[own] - p, axis=1)))]
+    return vertices[k], float(np.linalg.norm(vertices[k] - p))
+
+
 def _part_of_vertices(skull: Mesh, reg: Registration, near_mm: float = 15.0) -> np.ndarray:
     """Per CT skull vertex: the part (CRANIUM, MANDIBLE) of the nearest registered reference sample, -1 where
     none lies within `near_mm`; then a connected piece of the surface that is mostly (> 80 %) mandible is mandible
     throughout (the mandible of an open mouth is a piece of its own, and its vertices where the registration is a
     few mm off would otherwise go to the cranium or to neither; a closed mouth joins it to the cranium through the
     teeth, and then the vertices keep their own labels)."""
-    d, i = cKDTree(reg.moved).query(skull.vertices, distance_upper_bound=near_mm)
-    ok = np.isfinite(d)
-    part = np.where(ok, reg.parts[np.where(ok, i, 0)], -1)
+    part = _nearest_part(skull, reg, near_mm)
     if len(skull.faces):
         piece = np.full(len(skull.vertices), -1)
         piece[skull.faces.ravel()] = np.repeat(skull.face_regions(), 3)

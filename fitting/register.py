@@ -113,7 +113,7 @@ def similarity_icp(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: n
 
 def nonrigid(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndarray, *,
              sigmas=(30.0, 18.0, 10.0), iterations: int = 15, max_dist=(16.0, 10.0, 6.0),
-             min_cos: float = 0.5, parts: np.ndarray | None = None,
+             min_cos: float = 0.5, parts: np.ndarray | None = None, part_targets: dict[int, np.ndarray] | None = None,
              dst_tree: cKDTree | None = None, progress: Progress | None = None) -> tuple[np.ndarray, dict]:  # fmt: skip
     """Smoothly deform the points `src` (unit normals `src_n`) onto the surface sampled by `dst`.
 
@@ -124,10 +124,25 @@ def nonrigid(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndar
     carried by its paired neighbours or, with none within a few sigma, stays. Returns ``(moved, info)`` with the
     per-point distance to the closest target point after the fit (`residual_mm`) and the per-level iterations.
     `parts` (one integer label per source point) keeps the field of each part to itself: the mandible's
-    displacement is not averaged with the maxilla's across the teeth. `progress` is called once per iteration.
+    displacement is not averaged with the maxilla's across the teeth. `part_targets` (part label -> mask over
+    `dst`) restricts a part's pairs to its own bone (the mandible's teeth to what the cranium does not cover).
+    `progress` is called once per iteration.
     """
     parts = np.zeros(len(src), dtype=int) if parts is None else np.asarray(parts)
     dst_tree = dst_tree or cKDTree(dst)
+    own = {k: (np.flatnonzero(m), cKDTree(dst[m])) for k, m in (part_targets or {}).items() if m.sum() >= 10}
+
+    def residuals(cur, normals, md):
+        if not own:
+            return _residuals(cur, normals, dst, dst_n, dst_tree, md, min_cos)
+        disp, has = np.zeros_like(cur), np.zeros(len(cur), bool)
+        for k in np.unique(parts):
+            mine = np.flatnonzero(parts == k)
+            idx, tree = own.get(k, (None, dst_tree))
+            d_, n_ = (dst, dst_n) if idx is None else (dst[idx], dst_n[idx])
+            t_, h_ = _residuals(cur[mine], normals[mine], d_, n_, tree, md, min_cos)
+            disp[mine[h_]], has[mine[h_]] = t_, True
+        return disp[has], has
     cur = src.copy()
     normals = src_n.copy()
     levels = []
@@ -135,7 +150,7 @@ def nonrigid(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndar
         it = 0
         for it in range(iterations):  # noqa: B007 - reported
             tick(progress, (level + it / iterations) / len(sigmas), f"non-rigid fit, {sigma:g} mm")
-            target, has = _residuals(cur, normals, dst, dst_n, dst_tree, md, min_cos)
+            target, has = residuals(cur, normals, md)
             if has.sum() < 10:
                 break
             step = np.zeros_like(cur)
@@ -149,7 +164,7 @@ def nonrigid(src: np.ndarray, src_n: np.ndarray, dst: np.ndarray, dst_n: np.ndar
         levels.append({"sigma_mm": sigma, "max_dist_mm": md, "iterations": it + 1})
         normals = moved_normals(src, src_n, cur)
     dist, _ = dst_tree.query(cur)
-    _, paired = _residuals(cur, normals, dst, dst_n, dst_tree, max_dist[-1] / 2.0, min_cos)
+    _, paired = residuals(cur, normals, max_dist[-1] / 2.0)
     return cur, {"residual_mm": dist, "paired": paired, "levels": levels, "normals": normals}
 
 
