@@ -1020,9 +1020,10 @@ def _orbit(surf: _Surface, s: float, centre_h: np.ndarray) -> dict[str, tuple]:
     registration's orbit centre; the opening is the connected region around the centre whose rays go >= 20 mm
     deeper than the shallowest 2 % (brow and cheek), holes filled; the margin = hits just outside it. or / sci: in
     parasagittal sections 1 mm apart across the middle third of the opening's width, the crest is the extreme point
-    towards anterior-superior (lower margin) or anterior-inferior (upper margin); or = the lowest lower crest, sci =
-    the highest upper crest. ex: the most anterior point of the lateral rim at the opening's mid-height; en: the
-    extreme point towards anterior-lateral (45 deg) of the medial rim there.
+    towards anterior-superior (lower margin) or anterior-inferior (upper margin); or = the lowest lower crest (the
+    middle of the lowest stretch where the margin is flat, :func:`lowest_stretch`), sci = the highest upper crest.
+    ex: the most anterior point of the lateral rim at the opening's mid-height; en: the extreme point towards
+    anterior-lateral (45 deg) of the medial rim there.
     """
     a = np.radians(20.0)
     d = np.array([-s * np.sin(a), -np.cos(a), 0.0])  # into the orbit
@@ -1069,8 +1070,9 @@ def _orbit(surf: _Surface, s: float, centre_h: np.ndarray) -> dict[str, tuple]:
     out = {}
     pt = surf.frame.point
     text = "orbit margin in the view along its axis (posterior, 20 deg medially)"
-    out["or"] = (pt(min(lower, key=lambda p: p[2])[None])[0], 1.0, f"orbitale: the lowest crest of the lower margin "
-                 f"(extreme towards anterior-superior in parasagittal sections across its middle third; {text})") \
+    out["or"] = (pt(lower[lowest_stretch(np.array(lower)[:, [0, 2]])][None])[0], 1.0, "orbitale: the lowest "
+                 "crest of the lower margin (extreme towards anterior-superior in parasagittal sections across its "
+                 f"middle third; the middle of its flat bottom; {text})") \
         if lower else (None, 0.0, "no lower margin crest")
     out["sci"] = (pt(max(upper, key=lambda p: p[2])[None])[0], 1.0, "supraorbital: the highest crest of the upper "
                   f"margin (extreme towards anterior-inferior in parasagittal sections; {text})") \
@@ -1093,6 +1095,24 @@ def _orbit(surf: _Surface, s: float, centre_h: np.ndarray) -> dict[str, tuple]:
         pt(en[None])[0], 1.0, f"endocanthion (bony): the extreme point towards anterior-lateral (45 deg) of the "
         f"medial rim at the opening's mid-height ({text})")
     return out
+
+
+#: Crests this close in height to the lowest count as equally low: slice terraces and mesh noise on a 3 mm CT.
+FLAT_MM = 0.5
+
+
+def lowest_stretch(xz: np.ndarray) -> int:
+    """Index of the lowest of a margin's crests (`xz`: one (across, height) pair per section, in order across).
+
+    A single section's crest lower than both its neighbours is a hole or a spur in the margin, not its bottom: the
+    heights are taken through a 3-section median first. Where the margin is flat, of the crests within FLAT_MM of
+    the lowest, the one nearest their mean position across. (The orbit's lower margin is often flat: on a planning
+    CT with 3 mm slices the lowest of crests within 2 mm of each other over 12 mm jumped by 12 mm across with a
+    2 degree roll of the frame, and one section's spur lay 3 mm below its neighbours.)"""
+    xz = np.asarray(xz, float)
+    z = ndimage.median_filter(xz[:, 1], size=3, mode="nearest")
+    low = np.flatnonzero(z <= z.min() + FLAT_MM)
+    return int(low[np.argmin(np.abs(xz[low, 0] - xz[low, 0].mean()))])
 
 
 def _inferior_malar(surf: _Surface, x: float, orb_h: np.ndarray):

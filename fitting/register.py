@@ -28,9 +28,34 @@ def rotation_about(axis: np.ndarray, degrees: float) -> np.ndarray:
     return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
 
 
+#: A start's plane replaces the first start's only if its mirror residual is lower by more than this fraction.
+RESTART_GAIN = 0.01
+
+
 def symmetry_plane(points: np.ndarray, *, guess_normal=(1.0, 0.0, 0.0), iterations: int = 200,
-                   trim_pct: float = 85.0, progress: Progress | None = None) -> dict:  # fmt: skip
+                   trim_pct: float = 85.0, restarts_deg: float = 0.0, progress: Progress | None = None) -> dict:
     """Symmetry plane ``n . x = d`` of a point cloud by mirror ICP.
+
+    Mirror ICP can settle in a local optimum (measured on a planning CT: from the scanner's x axis a plane rolled
+    2 degrees from the one with the lowest residual). With `restarts_deg`, four more starts tilt the guess by that
+    angle about two axes across it; the plane with the lowest residual is taken if it is RESTART_GAIN lower than the
+    first start's (so a well-posed cloud keeps the first start's plane exactly).
+    """
+    first = _symmetry_plane(points, guess_normal, iterations, trim_pct, progress)
+    if restarts_deg <= 0:
+        return first
+    n0 = np.asarray(guess_normal, float) / np.linalg.norm(guess_normal)
+    across = np.linalg.svd(n0[None])[2][1:]  # two unit axes perpendicular to the guess
+    others = [_symmetry_plane(points, rotation_about(axis, sign * restarts_deg) @ n0, iterations, trim_pct, None)
+              for axis in across for sign in (1.0, -1.0)]  # fmt: skip
+    best = min(others, key=lambda p: p["residual_mm"])
+    if best["residual_mm"] < (1.0 - RESTART_GAIN) * first["residual_mm"]:
+        return {**best, "first_start_residual_mm": first["residual_mm"]}
+    return first
+
+
+def _symmetry_plane(points, guess_normal, iterations: int, trim_pct: float, progress: Progress | None) -> dict:
+    """One start of :func:`symmetry_plane`.
 
     The points are reflected in the plane through their median with normal `guess_normal`, then a rigid motion is
     fitted, trimmed to the best `trim_pct` % of closest pairs each step, until it stops changing. The composite is a

@@ -17,9 +17,11 @@ CT's seeds and its dentition:
 - both jaws are edentulous (no tooth crown anywhere in the scan, resorbed alveolar ridges): ``id`` is the mandible's
   midline alveolar crest, the lower second-molar stations lie along the fitted arch at mean crown widths, and the
   lower occlusal plane runs through crest heights raised by mean crown heights; there are no teeth guides;
-- thin bone lost below the bone level between the 3 mm slices (the anterior maxilla and its ridge, the nasal bones'
-  lower part, the medial rim of the left orbit) leaves the landmarks defined on it undefined, each with the reason
-  (a rule that placed a point anyway is caught by the plausibility checks below);
+- thin bone lost below the bone level between the 3 mm slices (the upper alveolar ridge) leaves the landmarks
+  defined on it undefined, each with the reason (a rule that placed a point anyway is
+  caught by the plausibility checks below); the nasal bones and the anterior maxilla are there since the
+  extraction keeps the face's front under the mask (they were cut off with it before, and n, na, a, sd, tr were
+  undefined);
 - the mouth is held open by a bite block (the mandible turned ~20 deg about the condyles): the arches are seen from
   the middle of the gap between the jaws, and the mandible has its own frame (as on the sample);
 - 3 mm slices: heights (z) are read from a trilinear interpolation of 3 mm samples, so thin edges (nasal bones, the
@@ -169,9 +171,6 @@ class Chus082Placer(Placer):
         M = self.mframe
         return M.world(M.local(self.crest_lower) + np.array([0.0, 0.0, CROWN_HEIGHT_LOWER_I1 + CEJ_TO_CREST]))
 
-    def place_nasal_guides(self) -> None:
-        self.guide_notes["nasal"] = "the anterior maxilla (A point, nasal spine) lies below the bone level: no guides"
-
     def place_teeth_guides(self) -> None:
         self.guide_notes["teeth"] = "edentulous: no teeth guides"
         self.supporting = {}
@@ -259,12 +258,13 @@ def write_docs(P: Placer, res: dict, thresholds: dict) -> None:
         "  estimates along the lower arch (mean crown widths and heights), flagged below.",
         f"- Undefined ({len(P.undefined)}): {', '.join(P.undefined)}: thin bone that the 3 mm slices lose below the "
         "bone level",
-        "  (the anterior maxilla and its ridge, the nasal bones' lower part, the left orbit's medial rim), or a rule "
-        "without",
+        "  (the upper alveolar ridge), or a rule without",
         "  an extreme in its window; the reasons are in the table. They are left out of the held-out comparison.",
-        "- What the comparison means: the references follow written rules, not an examiner's eye; for g, pog, me, b "
-        "and zy",
-        "  the detector refines its points by similar rules, so part of their agreement is by construction.",
+        "- What the comparison means: the references follow written rules, not an examiner's eye; the detector "
+        "constructs",
+        "  most of its points by the same definitions (`fitting/autolandmarks.py`), so the held-out figure measures "
+        "how well",
+        "  registration and rules find those constructions on an unseen head, not agreement with an examiner.",
         "- 3 mm slices: heights of thin edges are uncertain by about half a slice.",
         f"- Every point is snapped to the skull mesh; largest snap {max(res['snap_mm'].values()):.2f} mm.",
         "",

@@ -14,6 +14,8 @@ Method (Kähler, Haber & Seidel 2003, Appendix A Table 1; ``resources/landmarks/
 1. Load the sample CT and extract the skull with :func:`extract_surfaces` defaults (the mesh every point is snapped to).
 2. Midsagittal plane: the skull above the hard palate is mirrored and matched to itself by ICP (a reflection composed
    with a rigid motion); the symmetry plane is the eigenvector of the composite's linear part with eigenvalue -1.
+   Five starts (the scanner's x axis, and it tilted 3 degrees four ways): the lowest mirror residual wins if it is
+   1 % below the first start's (the planning CT's first start settles 2 degrees rolled, residual 1.28 against 1.21).
 3. Frankfort frame: x' = the plane normal (patient left), z' perpendicular to the Frankfort horizontal through both
    porions (tops of the bony ear canals, found in the CT) and the mean orbitale, y' = z' x x' (posterior).
    "Most anterior", "lowest", "most lateral" in the definitions are taken in this frame.
@@ -44,7 +46,7 @@ from scipy import ndimage
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
-from facerecon.fitting.autolandmarks import LOWER_CROWN_WIDTHS_MM, gonial_angle
+from facerecon.fitting.autolandmarks import LOWER_CROWN_WIDTHS_MM, gonial_angle, lowest_stretch
 from facerecon.fitting.landmarks import LandmarkSet, skull_landmark_ids, write_markups
 from facerecon.fitting.register import symmetry_plane
 from facerecon.volume.files import atomic_write_bytes
@@ -348,7 +350,8 @@ class Placer:
         or / sci: in parasagittal sections 1 mm apart across the middle third of the orbit's width, the margin crest
         is the extreme point towards anterior-superior (lower margin) or anterior-inferior (upper margin), i.e.
         where the surface turns through 45 deg from facing forwards to facing into the orbit; or = the lowest lower
-        crest, sci = the highest upper crest. ex / en: in the horizontal section through the opening's centre, the
+        crest (where the margin is flat, the middle of its lowest stretch: ``lowest_stretch``), sci = the highest
+        upper crest. ex / en: in the horizontal section through the opening's centre, the
         lateral crest is the most anterior point of the lateral rim, the medial crest the extreme point towards
         anterior-lateral (45 deg) on the medial rim (anterior lacrimal crest / frontal process of the maxilla).
         """
@@ -374,7 +377,7 @@ class Placer:
                 if p is not None:
                     upper.append(p)
         lower, upper = np.array(lower), np.array(upper)
-        orb = lower[np.argmin(frame.local(lower)[:, 2])]
+        orb = lower[lowest_stretch(frame.local(lower)[:, [0, 2]])]
         sci = upper[np.argmax(frame.local(upper)[:, 2])]
         zc = centre[2]
         # Margin points near the centre's height on either side (the opening's outline is sampled unevenly).
@@ -391,7 +394,8 @@ class Placer:
 
     def build_frame(self) -> Frame:
         sk = self.scene.skull.vertices
-        plane = symmetry_plane(sk[sk[:, 2] > self.cranium_min_z][::2], iterations=400, trim_pct=85.0)
+        plane = symmetry_plane(sk[sk[:, 2] > self.cranium_min_z][::2], iterations=400, trim_pct=85.0,
+                               restarts_deg=3.0)
         self.plane = plane
         n, d = plane["normal"], plane["d"]
         self.log(f"midsagittal plane: n = {np.round(n, 5).tolist()}, d = {d:.3f} mm, "
@@ -1172,7 +1176,8 @@ def place_all(scene: Scene, log=print, placer: type[Placer] | None = None) -> Pl
         P.put(f"or_{side}", o["or"],
               "suborbital / orbitale: in parasagittal sections 1 mm apart across the middle third of the orbit's "
               "width, the lower-margin crest = the extreme point towards anterior-superior (45 deg: where the "
-              "surface turns from facing forwards to facing up into the orbit); or = the lowest such crest")
+              "surface turns from facing forwards to facing up into the orbit); or = the lowest such crest (the middle "
+              "of the crests within 0.5 mm of the lowest, where the margin is flat)")
         P.put(f"en_{side}", o["en"],
               "endocanthion (bony): in the horizontal section through the centre of the orbital opening, the medial "
               "margin crest = the extreme point towards anterior-lateral (45 deg) on the medial rim (anterior "
