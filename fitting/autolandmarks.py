@@ -19,7 +19,9 @@ Method
    landmarks were placed (`scripts/place_vhf_landmarks.py`): porion (top of the ear canal's opening in a side
    view), the orbit margins (orbitale, supraorbital, exocanthion; in a view along the orbit's axis), glabella and
    pogonion (most anterior on the midline profile), menton (lowest), nasion and supramentale (deepest point of the
-   midline profile between their neighbours), zygion (most lateral on the arch), supraglenoid and mastoid from the
+   midline profile between their neighbours), rhinion (lower end of the nasal bones on the midline profile), the
+   A point and supradentale on the midline maxilla below the aperture, supraglabella by the facial-thirds canon
+   from glabella and the nasal spine, zygion (most lateral on the arch), supraglenoid and mastoid from the
    porion, lateral orbit and inferior malar from the orbit, gonion (:func:`gonial_angle`), sub-M2 at the second
    molar's station along the alveolar arch. The others keep the registration's point; so does the endocanthion,
    whose rule only lowers its confidence (see EN_NOT_MOVED). A rule's point more than RULE_MAX_MOVE_MM from the
@@ -813,12 +815,28 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
     if only is not None:
         return
     # Midline: x = 0 is the symmetry plane (both frames' origins lie on their planes).
-    if ok("g"):
+    if ok("na"):
+        put("na", _rhinion(cs, hc("na")))
+    if ok("g", "sci_L", "sci_R"):
+        # Between the supraorbital ridges: from 5 mm below to 20 mm above their mean height (as the references).
+        sci_z = 0.5 * (hc("sci_L")[2] + hc("sci_R")[2])
+        put("g", _most_anterior(cs, np.array([0.0, hc("g")[1], sci_z + 7.5]), 12.5,
+                                "glabella: most anterior point of the midline profile between the supraorbital "
+                                "ridges (5 mm below to 20 mm above their mean height)"))  # fmt: skip
+    elif ok("g"):
         put("g", _most_anterior(cs, hc("g"), 8.0, "glabella: most anterior point of the midline profile between "
                                 "the supraorbital ridges (8 mm above and below the registration's height)"))
     if ok("g", "na", "n"):
         put("n", _deepest(cs, hc("na"), hc("g"), "nasion: deepest point of the midline nasal-root concavity "
                           "between na and g"))  # fmt: skip
+    if ok("a"):
+        found = _maxilla_midline(cs, hc("a"), hc("na")[2] if ok("na") else hc("a")[2] + 25.0,
+                                 hc("sd") if ok("sd") else None)  # fmt: skip
+        for name in ("a", "sd"):
+            if ok(name) and found is not None:
+                put(name, found[name])
+        if found is not None and ok("tr", "g"):
+            put("tr", _supraglabella(cs, hc("g"), found["ans_h"]))
     if ok("me"):
         put("me", _lowest(ms, hm("me"), 8.0, "menton: lowest point of the symphysis on the mandible's midsagittal "
                           "plane (8 mm front and back)"))  # fmt: skip
@@ -868,6 +886,104 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
             for side, _ in sides:
                 if ok(f"sbm2_{side}"):
                     put(f"sbm2_{side}", found[side])
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) index pairs of the True runs of a 1-D mask."""
+    edges = np.diff(np.r_[0, mask.astype(int), 0])
+    return list(zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True))
+
+
+#: The midline maxilla's front lies within this depth behind the registration's A point (the concavity is 2-6 mm
+#: deep); rays through the piriform aperture run on into the nasal cavity (on the CTs 20-30 mm deeper) and so split
+#: the profile into the nasal bones above and the maxilla below. The reference skull has bone of the septum 8-12 mm
+#: behind the aperture: there the split fails and the rule's point, far from the registration's, is not taken.
+MAXILLA_DEPTH_MM = 10.0
+
+#: The anterior nasal spine's tip lies within this height of the top of the midline maxilla's profile.
+SPINE_MM = 8.0
+
+#: An upper central incisor's crown is 10-11 mm tall: a ridge's lowest point farther than this from the
+#: registration's supradentale is an incisal edge, not the alveolar crest.
+SD_CREST_MM = 6.0
+
+
+def _maxilla_midline(surf: _Surface, a_h: np.ndarray, na_z: float, sd_h: np.ndarray | None) -> dict | None:
+    """The anterior nasal spine's tip (most anterior point of the top SPINE_MM of the midline maxilla's unbroken
+    profile below the piriform aperture), the A point and supradentale, as the references construct them: A is
+    the deepest point of the concavity
+    between the alveolar process's most anterior point (3 mm or more below the spine's tip) and the tip, raised to
+    the highest point within 0.25 mm of that depth; sd the lowest point of the midline alveolar ridge (rays up
+    from below, 2 mm in front of to 14 mm behind the tip). On a dentate maxilla the ridge's lowest point is the
+    incisal edge, not the crest between the incisors: sd's rule is only taken within SD_CREST_MM of the
+    registration's point."""
+    step = 0.25
+    prof = surf.front_profile(a_h[2] - 30.0, na_z - 3.0, a_h[1] + 40.0, step=step)
+    front = np.isfinite(prof[:, 1]) & (prof[:, 1] > a_h[1] - MAXILLA_DEPTH_MM)
+    runs = [r for r in _runs(front) if r[1] - r[0] >= 12]
+    if not runs:
+        return None
+    m0, m1 = max(runs, key=lambda r: prof[r[0]:r[1], 1].max())  # the run holding the spine: the most anterior
+    mx = prof[m0:m1]
+    # The spine's tip lies at the top of the run, where the aperture's lower margin is; lower down, incisor crowns
+    # can stand further forward.
+    top = max(0, len(mx) - int(SPINE_MM / step))
+    ans = top + int(np.argmax(mx[top:, 1]))
+    if ans < 13:
+        return None  # no alveolar process below the tip in view
+    pr = int(np.argmax(mx[: ans - 12, 1]))
+    seg = mx[pr:ans + 1]
+    deepest = float(seg[:, 1].min())
+    a_i = pr + int(np.nonzero(seg[:, 1] <= deepest + 0.25)[0].max())
+    out = {"ans_h": mx[ans],
+           "a": (surf.frame.point(mx[a_i][None])[0], 1.0,
+                 "mid-philtrum (A point): deepest point of the midline concavity between the alveolar process's "
+                 "most anterior point and the anterior nasal spine's tip, as high as it stays within 0.25 mm of "
+                 f"that depth ({mx[ans, 1] - deepest:.1f} mm behind the tip)")}  # fmt: skip
+    ys = np.arange(mx[ans, 1] - 14.0, mx[ans, 1] + 2.0 + 1e-9, step)
+    hits = surf.cast(np.stack([np.zeros_like(ys), ys, np.full_like(ys, mx[0, 2] - 6.0)], 1), "superior")
+    hits = hits[np.isfinite(hits[:, 0]) & (hits[:, 2] < mx[0, 2] + 19.0)]
+    if len(hits) == 0:
+        out["sd"] = (None, 0.0, "supradentale: no alveolar ridge above the search line")
+    else:
+        low = hits[int(np.argmin(hits[:, 2]))]
+        why = ("supradentale: lowest point of the midline alveolar ridge (rays up from below, 14 mm behind to 2 mm "
+               "in front of the spine's tip); the crest stands in where there are no incisors")
+        if sd_h is not None and np.linalg.norm(low - sd_h) > SD_CREST_MM:
+            out["sd"] = (None, 0.0, f"{why}: its point lies {np.linalg.norm(low - sd_h):.0f} mm from the "
+                         "registration's, an incisal edge rather than the crest")
+        else:
+            out["sd"] = (surf.frame.point(low[None])[0], 1.0, why)
+    return out
+
+
+def _rhinion(surf: _Surface, na_h: np.ndarray):
+    """Rhinion, as the references place it: the lowest midline ray that still meets the nasal bones before the
+    profile drops into the piriform aperture (the lower end of the run of forward bone nearest the registration's
+    point that continues upwards to the nasal root)."""
+    step = 0.25
+    prof = surf.front_profile(na_h[2] - 15.0, na_h[2] + 15.0, na_h[1] + 40.0, step=step)
+    front = np.isfinite(prof[:, 1]) & (prof[:, 1] > na_h[1] - 2 * MAXILLA_DEPTH_MM)
+    top = len(prof)
+    runs = [r for r in _runs(front) if r[1] == top]  # reaching the window's top: the nasal bones and the frontal
+    why = ("rhinion: the lower end of the nasal bones, the lowest midline ray that still meets them before the "
+           "profile drops into the piriform aperture")
+    if not runs or runs[0][0] == 0:
+        return None, 0.0, f"{why}: no aperture below the nasal bones within 15 mm of the registration's point"
+    return surf.frame.point(prof[runs[0][0]][None])[0], 1.0, why
+
+
+def _supraglabella(surf: _Surface, g_h: np.ndarray, ans_h: np.ndarray):
+    """Supraglabella at the hairline by the facial-thirds canon, as the references place it: the midline frontal
+    profile as high above glabella as the spine's tip (subnasale) lies below it."""
+    z = g_h[2] + (g_h[2] - ans_h[2])
+    prof = _profile_front(surf, z - 0.5, z + 0.5, g_h[1], "supraglabella", reach=30.0)
+    why = (f"supraglabella: the midline frontal profile {g_h[2] - ans_h[2]:.0f} mm above glabella (facial thirds: "
+           "hairline to glabella = glabella to subnasale, subnasale ~ the spine's tip; a population rule, SD 5-8 mm "
+           "in height)")
+    if len(prof) == 0:
+        return None, 0.0, f"{why}: no frontal bone at that height"
+    return surf.frame.point(prof[len(prof) // 2][None])[0], 1.0, why
 
 
 #: The frontal bosses lie 20-55 mm above the supraorbital margins (the references' window); a point from the

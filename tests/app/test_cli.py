@@ -206,15 +206,17 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     # definitions (within 0.5 mm of the sample's reference at the orbits, where the registration was 1-3 mm off),
     # the headline is 23.5 % (25.47 before; 23.9 % with the reference landmarks themselves) and mean |d| 7.05 mm
     # (7.25 before): on this head the definitions with this table give a slightly thinner face than the drifted
-    # points did. The chain is deterministic on a machine; across CPUs and BLAS builds float rounding moves the
-    # decimated meshes' distances by far less than 1e-3 mm, and rounding the landmarks to 1e-5 mm moved the
-    # headline by 0.02 point. A regression of one point fails.
+    # points did. Since the midline rules construct rhinion, A point, supradentale and supraglabella too and the
+    # orbitale is the middle of its margin's lowest stretch: 23.76 % and mean |d| 6.84 mm (the body keeping the
+    # face's features beyond its core's reach leaves this face as it was). The chain is deterministic on a
+    # machine; across CPUs and BLAS builds float rounding moves the decimated meshes' distances by far less than
+    # 1e-3 mm, and rounding the landmarks to 1e-5 mm moved the headline by 0.02 point. A regression of one point fails.
     m = json.loads((tmp_path / "demo" / "reconstruct" / "metrics.json").read_text())
-    assert m["within_2_5mm_pct"] == pytest.approx(23.5, abs=0.3)
-    assert m["within_5mm_pct"] == pytest.approx(47.34, abs=0.3)
-    assert m["mean_abs_mm"] == pytest.approx(7.053, abs=0.05)
-    assert m["truth_to_reconstruction"]["within_2_5mm_pct"] == pytest.approx(20.66, abs=0.3)
-    assert recon["versus_true_skin"]["within_2_5mm_pct"] == pytest.approx(19.5, abs=0.3)
+    assert m["within_2_5mm_pct"] == pytest.approx(23.76, abs=0.3)
+    assert m["within_5mm_pct"] == pytest.approx(48.6, abs=0.3)
+    assert m["mean_abs_mm"] == pytest.approx(6.837, abs=0.05)
+    assert m["truth_to_reconstruction"]["within_2_5mm_pct"] == pytest.approx(21.07, abs=0.3)
+    assert recon["versus_true_skin"]["within_2_5mm_pct"] == pytest.approx(19.8, abs=0.3)
 
 
 def test_preview_records_its_provenance(tmp_path, phantom_mha):

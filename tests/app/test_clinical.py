@@ -1,6 +1,6 @@
 """A real radiotherapy planning CT (`rt-head-chus082`: mask, head holder, couch, bite block, 3 mm slices, scanned
 down to the chest), fully automatic: the skull is cranium and mandible, the skin the patient's, the fit has no
-folds for any build, and the evaluation works although the open mouth leaves mid-philtrum undefined."""
+folds for any build, and the evaluation works."""
 
 from __future__ import annotations
 
@@ -34,6 +34,22 @@ def test_what_is_not_the_patient_is_left_out(planning_case):
     assert skin[head, 1].max() < 140 and np.ptp(skin[head, 0]) < 180
 
 
+def test_the_face_keeps_its_nose_under_the_mask(planning_case):
+    """The mask pressed on the forehead, cheeks and chin joins the face's front to itself all round the head; the
+    front (nose, lips) must still be the body's. The nose tip stands 34.5 mm in front of the reference nasion
+    (measured; a nose projects 25-40 mm from nasion in adults); with the front lost it was the chin at 19.6 mm."""
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.resources import resource_path
+
+    ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
+    n = ref.points_lps[ref.names.index("n")]
+    skin = planning_case.surfaces.skin.vertices
+    below = (np.abs(skin[:, 0] - n[0]) < 15) & (skin[:, 2] < n[2]) & (skin[:, 2] > n[2] - 60)
+    tip = skin[below][np.argmin(skin[below, 1])]  # the most anterior point (LPS: -y is anterior)
+    assert n[1] - tip[1] > 28 and 25 < n[2] - tip[2] < 50, tip
+    assert planning_case.surfaces.info["body"]["features_ml"] > 50  # the front beyond the core's reach
+
+
 def test_the_skull_is_cranium_and_mandible(planning_case):
     s = planning_case.surfaces
     skull, other = s.skull.vertices, s.other_bone.vertices
@@ -63,13 +79,17 @@ def test_landmarks_are_placed_and_the_fit_has_no_folds_for_any_build(planning_ca
         assert result.folds["triangles"] == 0
 
 
-def test_the_evaluation_works_with_mid_philtrum_undefined(planning_case):
+def test_the_evaluation_against_the_true_skin(planning_case):
+    """The face region is built from this head's own landmarks (none estimated now that the front of the face is
+    kept) and the reconstruction is compared with the skin the extraction found."""
     planning_case.set_table_choice(TableChoice(sex="F"))
     steps.fit(planning_case)
     steps.evaluate(planning_case)
     m = planning_case.comparison.evaluation.metrics
-    assert any(e.startswith("mid-philtrum") for e in m["face_region"]["estimated"])
-    assert m["within_2_5mm_pct"] > 30  # measured 55.8 % (the true skin still carries the mask where it touches)
+    assert m["face_region"]["estimated"] == [], m["face_region"]["estimated"]
+    # Measured 58.6 % within 2.5 mm (the true skin to the reconstruction: 50.8 %); where the mask lies on the face
+    # the true skin still carries it (up to its 2 mm thickness), which this figure includes.
+    assert m["within_2_5mm_pct"] > 50
 
 
 def test_the_held_out_reference_lies_on_this_skull_and_validates(planning_case, shared_data):
@@ -88,18 +108,19 @@ def test_the_held_out_reference_lies_on_this_skull_and_validates(planning_case, 
     schema = json.loads((shared_data / "formats" / "markups-schema-v1.0.3.json").read_text())
     jsonschema.validate(json.loads(path.read_text()), schema)
     ref = read_markups(path).defined()
-    assert len(ref) >= 28  # 38 + 2 porions; the lost thin bone (nasal tips, anterior maxilla) leaves the rest
+    assert len(ref) >= 36  # 38 + 2 porions; the upper alveolar ridge (spm2) is lost, fe_L's rule finds no boss
     d, _, _ = ClosestPoint(planning_case.surfaces.skull).query(ref.points_lps)
     assert d.max() < 1.0, dict(zip(ref.names, d.round(2), strict=True))  # snapped to the same surface
 
 
 def test_automatic_landmarks_on_a_head_the_reference_skull_was_not_built_from(planning_case):
-    """The held-out figure: the shipped reference skull carries only the sample's landmarks. Measured 1.79 mm mean,
-    1.20 median, 5.99 max over 28 landmarks: the issue's target (mean <= 2, max <= 6 mm) is met, with no margin on
-    the max: the worst is en_R (6.0 mm), which keeps the registration's point (its rule's point folds the fit) and
-    says so with confidence 0.19, below the level that lists it for checking. The detector's rules and the reference
-    follow the same written definitions, so this measures how well registration and rules find those
-    constructions on an unseen head, not agreement with a human's placement."""
+    """The held-out figure: the shipped reference skull carries only the sample's landmarks. Measured 1.83 mm mean,
+    1.38 median, 5.3 max over 34 landmarks (`facerecon bench`): the issue's target (mean <= 2, max <= 6 mm) is met;
+    the worst are both endocanthions (5.3, 5.1 mm), which keep the registration's point (their rule's point folds
+    the fit) and say so with confidence 0.26-0.28, below the level that lists them for checking. The detector's
+    rules and the reference follow the same written definitions, so this measures how well registration and rules
+    find those constructions on an unseen head, not agreement with a human's placement. The bound on the mean
+    leaves a tenth of a millimetre: a regression of the midline or orbit rules fails it."""
     from facerecon.bench import landmark_errors
     from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
     from facerecon.fitting.landmarks import read_markups
@@ -108,8 +129,8 @@ def test_automatic_landmarks_on_a_head_the_reference_skull_was_not_built_from(pl
     ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
     det = planning_case.detection
     e = landmark_errors(det, ref)  # what `facerecon bench` reports
-    assert e["compared"] >= 25
-    assert e["mean_mm"] <= 2.0, e["errors_mm"]
+    assert e["compared"] >= 33
+    assert e["mean_mm"] <= 2.0 and e["max_mm"] <= 6.0, e["errors_mm"]
     far = {n: x for n, x in e["errors_mm"].items() if x > 6.0}
     assert all(det.confidence[n] < LOW_CONFIDENCE for n in far), {n: det.confidence[n] for n in far}
     assert e["mean_mm_confidence_ge_0_5"] < e["mean_mm_confidence_lt_0_5"]  # confidence tells the worse ones

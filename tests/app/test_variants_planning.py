@@ -27,8 +27,9 @@ from facerecon.volume.io import load_volume
 from .automatic import frankfort_pitch, run_automatic
 
 REFERENCE = resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json")
-# Measured (mean / max landmark error, mm): tilted 1.66 / 5.4, missing slice 1.66 / 6.6 (en_R, confidence 0.13),
-# vault cut 1.81 / 6.4 (en_R, 0.14); the CT as scanned 1.79 / 6.0 (test_clinical.py).
+# Measured (mean / max landmark error, mm): tilted 2.07 / 6.2 (id, confidence 0.29), missing slice 1.78 / 5.6,
+# vault cut 1.94 / 12.5 (sbm2_L, confidence 0.19: the lower molar station, with the vault's registration cue gone);
+# the CT as scanned 1.83 / 5.3 (test_clinical.py).
 VARIANTS = ("tilted_30", "missing_slice", "vault_cut")
 
 
@@ -94,7 +95,7 @@ def test_the_fit_has_no_folds_and_the_evaluation_runs(variant):
     r = case.reconstruction
     assert not folded(r.aligned_template, r.mesh).any() and r.folds["triangles"] == 0
     m = case.comparison.evaluation.metrics
-    assert m["within_2_5mm_pct"] > 35  # measured 49-55 % (the true skin keeps the mask where it lies on the face)
+    assert m["within_2_5mm_pct"] > 35  # measured 42-55 % (the true skin keeps the mask where it lies on the face)
     assert any(e.startswith("supraglabella") for e in m["face_region"]["estimated"]) == (name == "vault_cut")
     if name == "missing_slice":
         assert any("resampled" in w for w in case.volume.meta["warnings"])

@@ -264,13 +264,17 @@ def test_missing_parts_are_undefined_or_refused(atlas):
     undefined = {n for n, s in zip(det.landmarks.names, det.landmarks.status, strict=True) if s == "undefined"}
     assert undefined == set(MANDIBLE_LANDMARKS) & set(skull_landmark_ids())
     assert "no mandible" in det.reasons["pog"] and "lower_cej" not in det.guides
-    # The cranium is all there: the landmarks no rule refines are placed where the reference has them; those the
-    # rules construct (orbit margins, porion and what hangs on it) follow this skull's own anatomy, which is not
-    # the sample's: they land up to ~8 mm from where the sample's placements were mapped onto it (measured: sci_L
-    # 7.7 mm, mp_L 5.1, lo_R 3.6, or_L 1.7, sg_R 1.8), but on the same structure.
-    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n]) for n in ("tr", "sd", "a", "na", "fe_L")]
+    # The cranium is all there: the landmarks no rule refines are placed where the reference has them (measured
+    # <= 1.9 mm); those the rules construct (orbit margins, porion and what hangs on it, the midline) follow this
+    # skull's own anatomy, which is not the sample's: they land up to ~9 mm from where the sample's placements were
+    # mapped onto it (measured: sci_L 8.6 mm, mp_R 5.9, zy_L 4.8, g 4.2, sd 2.7), but on the same structure. (On
+    # this skull, which has teeth and a bony septum close behind the aperture, the midline maxilla's rules do not
+    # apply: their points are far from the registration's, and the registration's are kept.)
+    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n])
+           for n in ("fe_L", "fe_R", "en_L", "en_R", "spm2_L", "spm2_R")]  # fmt: skip
     assert max(err) < 2.0
-    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n]) for n in ("or_L", "sg_R", "mp_L", "lo_R", "sci_L")]
+    err = [np.linalg.norm(det.landmarks[n] - atlas.landmarks[n])
+           for n in ("or_L", "sg_R", "mp_R", "lo_R", "sci_L", "zy_L", "g", "n", "sd", "a", "na", "tr")]  # fmt: skip
     assert max(err) < 10.0
     jaw_only = Mesh(atlas.mesh.vertices, faces[(atlas.part[faces] == MANDIBLE).all(1)])
     with pytest.raises(LandmarkError, match="does not fit|no cranium"):
