@@ -179,22 +179,27 @@ def _features(hu: np.ndarray, inside: np.ndarray, body: np.ndarray, rest: np.nda
     soft = rest & ~dense
     labels, n = ndi.label(soft, structure=structure)
     touching = np.bincount(labels[around & soft], minlength=n + 1) > 0
-    reach = np.asarray(ndi.maximum(beyond, labels, np.arange(n + 1))) if n else np.zeros(1)
-    keep = touching & (reach <= FEATURE_MM)
+    far = np.zeros(n + 1, bool)
+    far[np.unique(labels[soft & (beyond > FEATURE_MM)])] = True
+    keep = touching & ~far
     keep[0] = False
     out = keep[labels]
     counts = {"soft_voxels": int(out.sum()), "far_soft_voxels": int((soft & ~out).sum())}
-    dlabels, dn = ndi.label(dense, structure=structure)
     kept_dense = np.zeros_like(dense)
-    if dn:
-        shell = ndi.binary_dilation(dense, structure=structure) & ~dense
+    box = ndi.find_objects(dense.view(np.uint8))
+    if box:
+        # Within the dense voxels' bounding box, a voxel wider (the shell around them).
+        sl = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in box[0])
+        d_ = dense[sl]
+        dlabels, dn = ndi.label(d_, structure=structure)
+        shell = ndi.binary_dilation(d_, structure=structure) & ~d_
         owner = ndi.maximum_filter(dlabels, size=3)[shell]  # the dense piece a shell voxel borders (one of them)
         total = np.bincount(owner, minlength=dn + 1)
-        air = np.bincount(owner[~inside[shell]], minlength=dn + 1)
-        on_body = np.bincount(owner[(body | out)[shell]], minlength=dn + 1)
+        air = np.bincount(owner[~inside[sl][shell]], minlength=dn + 1)
+        on_body = np.bincount(owner[(body[sl] | out[sl])[shell]], minlength=dn + 1)
         covered = (on_body > 0) & (air < 0.5 * np.maximum(total, 1))
         covered[0] = False
-        kept_dense = covered[dlabels]
+        kept_dense[sl] = covered[dlabels]
     counts |= {"dense_voxels": int(kept_dense.sum()), "exposed_dense_voxels": int((dense & ~kept_dense).sum())}
     return out | kept_dense, counts
 
