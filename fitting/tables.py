@@ -1,8 +1,11 @@
-"""Soft-tissue depth tables: the shipped Rhine & Moore 1984 table, user CSVs, and explicit fallbacks.
+"""Soft-tissue depth tables: the shipped Rhine & Moore 1984 table and the 2023 T-Table, user CSVs, and explicit
+fallbacks.
 
 A table file is a CSV with a ``#`` header block (source, population, method, units, version, uncertain cells) and
-one row per landmark base id with columns ``M_slender .. F_obese``; or, for a user's own measurements, two columns
-``id,depth_mm`` (one value per landmark id, e.g. ``zy_L``, or per base id such as ``zy``).
+one row per landmark base id with columns ``M_slender .. F_obese``; or one pooled column ``depth_mm`` (the 2023
+T-Table: sex and build do not apply), optionally with ``sd_mm``; or, for a user's own measurements, two columns
+``id,depth_mm`` (one value per landmark id, e.g. ``zy_L``, or per base id such as ``zy``). A shipped table's header
+may name its own fallback file (``# fallbacks: FILE``); otherwise ``fallbacks.csv`` applies.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from facerecon.volume.errors import FaceReconError
 
 SEXES = ("F", "M")
 BUILDS = ("slender", "normal", "obese")
-SHIPPED = {"rhine1984": "rhine_moore_1984.csv"}
+SHIPPED = {"rhine1984": "rhine_moore_1984.csv", "ttable2023": "ttable2023.csv"}
 
 
 class TableError(FaceReconError, ValueError):
@@ -36,10 +39,24 @@ class DepthTable:
     sha256: str = ""
     path: str = ""
     fallbacks: dict[str, tuple[str, str]] = field(default_factory=dict)  # base -> (source base, reason)
+    sds: dict[str, float] = field(default_factory=dict)  # base or id -> SD (mm), where the table gives one
 
     @property
     def single_column(self) -> bool:
+        """One depth per landmark: sex and build do not apply (a pooled table, or a user's own measurements)."""
         return all(set(v) <= {"depth_mm"} for v in self.values.values())
+
+    def sd(self, landmark_id: str, *, allow_fallback: bool = True) -> tuple[float, str] | None:
+        """The table's SD (mm) for `landmark_id` and where it came from (a fallback's source lends its SD too), or
+        None where the table gives none."""
+        base = _base(landmark_id)
+        for key in (landmark_id, base):
+            if key in self.sds:
+                return self.sds[key], f"{self.name} {key} sd_mm"
+        if allow_fallback and base in self.fallbacks and self.fallbacks[base][0] in self.sds:
+            source, reason = self.fallbacks[base]
+            return self.sds[source], f"fallback: {self.name} {source} sd_mm ({reason})"
+        return None
 
     def depth(self, landmark_id: str, *, sex: str, build: str, allow_fallback: bool = True) -> tuple[float, str]:
         """Depth (mm) for `landmark_id` (e.g. ``zy_L``) and where it came from.
@@ -49,7 +66,7 @@ class DepthTable:
         TableError
             When the table has no value and no fallback applies (or fallbacks are disallowed).
         """
-        base = landmark_id.rsplit("_", 1)[0] if landmark_id.endswith(("_L", "_R")) else landmark_id
+        base = _base(landmark_id)
         column = "depth_mm" if self.single_column else _column(sex, build)
         for key in (landmark_id, base):
             value = self.values.get(key, {}).get(column)
@@ -67,8 +84,15 @@ class DepthTable:
         )
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "path": self.path, "sha256": self.sha256, "header": self.header,
-                "uncertain_cells": self.alternatives}  # fmt: skip
+        out = {"name": self.name, "path": self.path, "sha256": self.sha256, "header": self.header,
+               "uncertain_cells": self.alternatives}  # fmt: skip
+        if self.single_column:
+            out["sex_and_build"] = "do not apply: one depth per landmark (the sex and build chosen are not used)"
+        return out
+
+
+def _base(landmark_id: str) -> str:
+    return landmark_id.rsplit("_", 1)[0] if landmark_id.endswith(("_L", "_R")) else landmark_id
 
 
 def _column(sex: str, build: str) -> str:
@@ -115,6 +139,7 @@ def _parse(path: Path, name: str) -> DepthTable:
         raise TableError(f"{path}: needs depth columns (M_slender .. F_obese, or depth_mm), got {fields}")
     values: dict[str, dict[str, float | None]] = {}
     alternatives: dict[str, str] = {}
+    sds: dict[str, float] = {}
     for lineno, row in enumerate(reader, start=2):
         key = (row.get(key_col) or "").strip()
         if not key:
@@ -124,24 +149,27 @@ def _parse(path: Path, name: str) -> DepthTable:
         cells = {}
         for c in data_cols:
             cell = (row.get(c) or "").strip()
-            if cell == "":
-                cells[c] = None
-                continue
-            try:
-                v = float(cell)
-            except ValueError:
-                raise TableError(f"{path}: row {lineno} ({key}) column {c}: {cell!r} is not a number") from None
-            if not 0.0 <= v <= 60.0:
-                raise TableError(f"{path}: row {lineno} ({key}) column {c}: {v} mm is outside 0-60 mm")
-            cells[c] = v
+            cells[c] = None if cell == "" else _number(path, lineno, key, c, cell)
         values[key] = cells
+        if "sd_mm" in fields and (row.get("sd_mm") or "").strip():
+            sds[key] = _number(path, lineno, key, "sd_mm", row["sd_mm"].strip())
         if row.get("alternatives"):
             alternatives[key] = row["alternatives"]
-    return DepthTable(name, header, values, alternatives, hashlib.sha256(raw).hexdigest(), str(path))
+    return DepthTable(name, header, values, alternatives, hashlib.sha256(raw).hexdigest(), str(path), sds=sds)
 
 
-def _fallbacks() -> dict[str, tuple[str, str]]:
-    path = resource_path("tables", "fallbacks.csv")
+def _number(path: Path, lineno: int, key: str, column: str, cell: str) -> float:
+    try:
+        v = float(cell)
+    except ValueError:
+        raise TableError(f"{path}: row {lineno} ({key}) column {column}: {cell!r} is not a number") from None
+    if not 0.0 <= v <= 60.0:
+        raise TableError(f"{path}: row {lineno} ({key}) column {column}: {v} mm is outside 0-60 mm")
+    return v
+
+
+def _fallbacks(file: str = "fallbacks.csv") -> dict[str, tuple[str, str]]:
+    path = resource_path("tables", file)
     rows = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln and not ln.startswith("#")]
     out = {}
     for row in csv.DictReader(rows):
@@ -152,7 +180,7 @@ def _fallbacks() -> dict[str, tuple[str, str]]:
 
 
 def load_table(name: str = "rhine1984", *, csv_path: str | Path | None = None) -> DepthTable:
-    """A shipped table by name (``rhine1984``) or a user's CSV file (`csv_path` wins)."""
+    """A shipped table by name (``rhine1984``, ``ttable2023``) or a user's CSV file (`csv_path` wins)."""
     if csv_path is not None:
         table = _parse(Path(csv_path), Path(csv_path).stem)
     else:
@@ -160,5 +188,7 @@ def load_table(name: str = "rhine1984", *, csv_path: str | Path | None = None) -
             raise TableError(f"unknown table {name!r}; shipped tables: {', '.join(SHIPPED)} "
                              "(or give your own CSV, `table_csv`)")
         table = _parse(resource_path("tables", SHIPPED[name]), name)
+        table.fallbacks = _fallbacks(table.header.get("fallbacks", "fallbacks.csv"))
+        return table
     table.fallbacks = _fallbacks()
     return table

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from facerecon import __version__
+from facerecon.fitting.tables import SHIPPED
 from facerecon.session import DEMO_EXCLUDE, FaceReconError
 from facerecon.volume.files import readable
 
@@ -92,7 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="skull landmarks, 3D Slicer markups JSON (.mrk.json); default: placed automatically")
     rc.add_argument("--guides", type=Path, help="hint guides (guides.json: nasal aperture, spine, canines, CEJ); "
                     "default: measured with the automatic landmarks, or none with --landmarks")
-    rc.add_argument("--table", default="rhine1984", help="shipped tissue-depth table (default rhine1984)")
+    rc.add_argument("--table", default="rhine1984", choices=tuple(SHIPPED),
+                    help="shipped tissue-depth table: rhine1984 (Rhine & Moore 1984, by sex and build; the default) "
+                         "or ttable2023 (the 2023 T-Table: pooled adult means with SDs, sex and build do not apply)")
     rc.add_argument("--table-csv", type=Path, help="your own tissue-depth table (CSV; overrides --table)")
     rc.add_argument("--sex", choices=("F", "M"), default="F", help="table column: sex (default F)")
     rc.add_argument("--build", choices=("slender", "normal", "obese"), default="normal", help="table column: build")
@@ -117,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     va.add_argument("--out", type=Path, required=True, help="output folder: cases.csv, summary.json, one per case")
     va.add_argument("--landmarks-dir", type=Path, help="folder with <case>.mrk.json (and <case>.guides.json); "
                     "cases without one are landmarked automatically")
+    va.add_argument("--table", default="rhine1984", choices=tuple(SHIPPED), help="shipped tissue-depth table")
     va.add_argument("--sex", choices=("F", "M"), default="F")
     va.add_argument("--build", choices=("slender", "normal", "obese"), default="normal")
     va.add_argument("--workers", type=_positive_int, help="worker processes (default: one per core)")
@@ -257,8 +261,10 @@ def print_reconstruction(record: dict, out: Path, *, preview: bool) -> None:
         say(f"automatic landmarks: {len(auto['undefined'])} undefined ({', '.join(auto['undefined']) or 'none'}), "
               f"{len(auto['low_confidence'])} below confidence {LOW_CONFIDENCE:g} "
               f"({', '.join(auto['low_confidence']) or 'none'})")
+    pooled = "sex_and_build" in record["table"]
     say(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
-          f"table {record['table']['name']} {p['sex']} {p['build']}")  # fmt: skip
+          f"table {record['table']['name']} " + ("(pooled: sex and build do not apply)" if pooled else
+                                                 f"{p['sex']} {p['build']}"))  # fmt: skip
     for st in record["skin_skull"]:
         say(f"  after {st['stage']:<16} skin inside bone {st['area_inside_bone_mm2']:>8.0f} mm2, "
               f"max depth {st['max_depth_inside_bone_mm']:.1f} mm")  # fmt: skip
@@ -304,7 +310,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from facerecon.cli.validate import run_validate
 
     summary = _run("validate", run_validate, args.inputs, args.out, landmarks_dir=args.landmarks_dir, sex=args.sex,
-                   build=args.build, workers=args.workers, scheduler=args.scheduler)  # fmt: skip
+                   build=args.build, table=args.table, workers=args.workers, scheduler=args.scheduler)  # fmt: skip
     say(f"{summary['ok']} of {summary['cases']} cases ok ({summary['parallel']}, {summary['seconds']:.0f} s)")
     if "within_2_5mm_pct" in summary:
         w = summary["within_2_5mm_pct"]

@@ -66,7 +66,7 @@ def discover_cases(inputs: list[Path], landmarks_dir: Path | None) -> list[Case]
     return cases
 
 
-def run_case(case: Case, out_dir: str, sex: str, build: str) -> dict[str, Any]:
+def run_case(case: Case, out_dir: str, sex: str, build: str, table: str = "rhine1984") -> dict[str, Any]:
     """Reconstruct and evaluate one case into ``out_dir/<case>`` (one session case: the CT is read and segmented
     once); a row for the table (errors included)."""
     from facerecon import jobs
@@ -78,7 +78,7 @@ def run_case(case: Case, out_dir: str, sex: str, build: str) -> dict[str, Any]:
                            "landmarks": "file" if case.landmarks else "automatic"}  # fmt: skip
     folder = Path(out_dir) / case.name
     try:
-        session = SessionCase.open(case.input, table=TableChoice(sex=sex, build=build))
+        session = SessionCase.open(case.input, table=TableChoice(table=table, sex=sex, build=build))
         record = jobs.reconstruct(session, folder, landmarks_file=case.landmarks, guides_file=case.guides,
                                   preview=False)  # fmt: skip
         source = record["landmarks_file"]
@@ -121,7 +121,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = None, sex: str = "F",
-                 build: str = "normal", workers: int | None = None, scheduler: str | None = None,
+                 build: str = "normal", table: str = "rhine1984", workers: int | None = None,
+                 scheduler: str | None = None,
                  progress=None) -> dict[str, Any]:  # fmt: skip
     """Run every case; write ``cases.csv`` and ``summary.json`` into `out`; return the summary."""
     if not inputs:
@@ -150,7 +151,7 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
         except (OSError, TimeoutError) as exc:
             raise ValidateError(f"{scheduler}: cannot reach the dask scheduler ({exc})") from None
         with client:
-            futures = [client.submit(run_case, c, str(out), sex, build, pure=False) for c in cases]
+            futures = [client.submit(run_case, c, str(out), sex, build, table, pure=False) for c in cases]
             for fut in dask_completed(futures):
                 done(fut.result())
         how = f"dask scheduler {scheduler}"
@@ -159,12 +160,12 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
         # Fresh interpreters ("spawn"): a forked child would inherit the parent's X/GL connection and VTK or
         # Embree threads, and can hang on them.
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(run_case, c, str(out), sex, build) for c in cases]
+            futures = [pool.submit(run_case, c, str(out), sex, build, table) for c in cases]
             for fut in as_completed(futures):
                 done(fut.result())
         how = f"{n} worker process(es)"
     summary = {**summarise(rows), "parallel": how, "seconds": round(time.perf_counter() - t0, 2),
-               "parameters": {"sex": sex, "build": build, "landmarks_dir": str(landmarks_dir or "")},
+               "parameters": {"table": table, "sex": sex, "build": build, "landmarks_dir": str(landmarks_dir or "")},
                "environment": environment()}  # fmt: skip
     with result_set(out, replaces=SUMMARY_FILES) as staged:  # the table and its summary as one set
         atomic_write_bytes(staged / "cases.csv", [_table(rows)])

@@ -117,6 +117,20 @@ def test_builds_keep_vertex_order_and_differ(sample_fit):
     assert r["slender"] < r["normal"] < r["obese"]
 
 
+def test_the_pooled_ttable_ignores_sex_and_build_and_says_where_each_depth_came_from(sample_fit):
+    """`--table ttable2023`: one depth per landmark, the same head whatever sex and build are chosen; every depth
+    names the table's pair or the fallback that stood in (tr, fe, en, ex, im, lo, sg, mp have no T-Table pair)."""
+    f = sample_fit
+    table = load_table("ttable2023")
+    results = [reconstruct(f["ctx"], f["landmarks"], f["template"], table, ReconstructOptions(sex=s, build=b),
+                           f["guides"]) for s, b in (("F", "slender"), ("M", "obese"))]  # fmt: skip
+    assert np.array_equal(results[0].mesh.vertices, results[1].mesh.vertices)
+    depths = results[0].depths
+    assert depths["g"]["depth_mm"] == 5.5 and depths["g"]["source"] == "ttable2023 g depth_mm"
+    assert depths["tr"]["source"].startswith("fallback: ttable2023 g")
+    assert depths["mp_L"]["source"].startswith("fallback: ttable2023 zy")
+
+
 def test_moving_one_landmark_rewarps(sample_fit):
     f = sample_fit
     result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])

@@ -1,9 +1,10 @@
-"""Tissue-depth tables: the shipped Rhine & Moore table, user CSVs, fallbacks and their errors."""
+"""Tissue-depth tables: the shipped Rhine & Moore table and 2023 T-Table, user CSVs, fallbacks and their errors."""
 
 from __future__ import annotations
 
 import pytest
 
+from facerecon.fitting.landmarks import skull_landmark_ids
 from facerecon.fitting.tables import TableError, load_table
 
 
@@ -18,6 +19,34 @@ def test_rhine_values_and_header():
     # the three cells that differ between reproductions are flagged
     assert set(t.alternatives) == {"sci", "zy", "sbm2"}
     assert len(t.sha256) == 64
+
+
+def test_ttable2023_pooled_means_sds_and_its_own_fallbacks(shared_data):
+    """The 2023 T-Table: one pooled column (sex and build do not apply), an SD per pair, its licence and credit,
+    and a value for every catalogue landmark, the eight it has no pair for by fallbacks it names."""
+    import csv
+
+    t = load_table("ttable2023")
+    assert t.single_column and "do not apply" in t.describe()["sex_and_build"]
+    g = (5.5, "ttable2023 g depth_mm")
+    assert t.depth("g", sex="F", build="slender") == t.depth("g", sex="M", build="obese") == g
+    assert t.depth("spm2_L", sex="F", build="normal")[0] == 26.0 and t.sd("spm2_L")[0] == 7.0
+    assert "CC BY 4.0" in t.header["license"] and "Hona" in t.header["source"]
+    missing = {"tr", "fe", "im", "lo", "sg", "en", "ex", "mp"}
+    for name in skull_landmark_ids():
+        value, source = t.depth(name, sex="F", build="normal")
+        base = name.rsplit("_", 1)[0] if name.endswith(("_L", "_R")) else name
+        assert source.startswith("fallback") == (base in missing), name
+        assert t.sd(name) is not None, name  # the uncertainty needs an SD at every landmark
+    with pytest.raises(TableError, match="no depth_mm value for landmark 'tr'.*fallbacks disabled"):
+        t.depth("tr", sex="F", build="normal", allow_fallback=False)
+    # Every value is the published one (the project's copy of ../shared/data/tissue-depth/ttable2023.csv).
+    rows = [r for r in (shared_data / "tissue-depth" / "ttable2023.csv").read_text().splitlines()
+            if not r.startswith("#")]  # fmt: skip
+    published = {r["catalogue"]: r for r in csv.DictReader(rows) if r["catalogue"]}
+    assert set(published) == set(t.values)
+    for base, r in published.items():
+        assert t.values[base]["depth_mm"] == float(r["mean_mm"]) and t.sds[base] == float(r["sd_mm"]), base
 
 
 def test_missing_value_is_an_explicit_fallback_or_an_error():

@@ -462,3 +462,20 @@ def test_a_landmark_dragged_in_the_3d_view_slides_over_the_bone(window, qtbot):
         for layer in ("skin", "reconstruction"):
             state.set_layer(layer, shown=True)
     np.testing.assert_allclose(ctl.case.landmarks["n"].point_lps, start)
+
+
+def test_a_pooled_table_greys_out_sex_and_build(window, qtbot):
+    """Choosing the 2023 T-Table in the fitting panel refits with it and greys out sex and build (one pooled depth
+    per landmark); back to Rhine & Moore they are live again."""
+    panel, ctl = window.modules["fitting"], window.ctl
+    try:
+        panel.table.setCurrentText("ttable2023")
+        assert ctl.wait(120)
+        assert not panel.sex.isEnabled() and not panel.build.isEnabled()
+        assert "do not apply" in panel.sex.toolTip()
+        assert ctl.case.reconstruction.depths["g"]["source"] == "ttable2023 g depth_mm"
+    finally:
+        panel.table.setCurrentText("rhine1984")
+        assert ctl.wait(120)
+    assert panel.sex.isEnabled() and panel.build.isEnabled()
+    assert ctl.case.reconstruction.depths["g"]["source"].startswith("rhine1984 g")

@@ -19,7 +19,7 @@ from PyQt6.QtWidgets import (
 )
 
 from facerecon.fitting.landmarks import load_catalogue
-from facerecon.fitting.tables import SHIPPED
+from facerecon.fitting.tables import SHIPPED, TableError
 from facerecon.session.case import TableChoice
 
 from . import Module
@@ -82,7 +82,19 @@ class FittingModule(Module):
             item = self.exclude.item(i)
             item.setCheckState(Qt.CheckState.Checked if item.text() in t.exclude else Qt.CheckState.Unchecked)
         self._loading = False
+        self.show_pooled()
         self.show_fit()
+
+    def show_pooled(self) -> None:
+        """Sex and build greyed out for a table with one depth per landmark (the 2023 T-Table, a user's own)."""
+        try:
+            pooled = self.ctl.case.table.single_column
+        except TableError:  # an unreadable user table says so when the fit runs
+            pooled = False
+        why = "this table has one depth per landmark: sex and build do not apply" if pooled else ""
+        for combo in (self.sex, self.build):
+            combo.setEnabled(not pooled)
+            combo.setToolTip(why)
 
     def choice(self) -> TableChoice:
         excluded = tuple(self.exclude.item(i).text() for i in range(self.exclude.count())
@@ -102,6 +114,7 @@ class FittingModule(Module):
                 return
             self._csv = Path(path)
         self.window.guarded(self.ctl.set_table, self.choice())
+        self.show_pooled()
 
     def show_fit(self) -> None:
         case = self.ctl.case
