@@ -210,19 +210,29 @@ def evaluate(recon: Mesh, truth: Mesh, skull_landmarks: LandmarkSet) -> Evaluati
     return Evaluation(recon_signed, r_region, truth_signed, t_region, metrics)
 
 
+#: A skin hit farther than this along a depth direction is not this landmark's skin (the ray left the face).
+MAX_DEPTH_MM = 80.0
+
+
+def measured_depths(skull_landmarks: LandmarkSet, normals: dict[str, Any], skin: Mesh) -> dict[str, float | None]:
+    """Per landmark with a direction: the distance from its skull point along that direction to the first hit on
+    `skin` (mm), None where the ray meets no skin within MAX_DEPTH_MM."""
+    names = [n for n in skull_landmarks.names if n in normals and n in skull_landmarks]
+    if not names:
+        return {}
+    s = np.array([skull_landmarks[n] for n in names])
+    d = np.array([normals[n] for n in names], float)
+    hits = RayCaster(skin).first_hit(s, d)
+    return {n: float(hits.distance[k]) if hits.hit[k] and hits.distance[k] < MAX_DEPTH_MM else None
+            for k, n in enumerate(names)}  # fmt: skip
+
+
 def true_depths(skull_landmarks: LandmarkSet, normals: dict[str, list[float]], table_depths: dict[str, float],
                 truth: Mesh) -> list[dict[str, Any]]:  # fmt: skip
     """Per landmark: the tissue depth measured on the CT along the same vector (skull point along its depth
     direction to the first true-skin hit) beside the table's value."""
-    names = [n for n in skull_landmarks.names if n in normals and n in skull_landmarks]
-    if not names:
-        return []
-    s = np.array([skull_landmarks[n] for n in names])
-    d = np.array([normals[n] for n in names], float)
-    hits = RayCaster(truth).first_hit(s, d)
     rows = []
-    for k, n in enumerate(names):
-        measured = float(hits.distance[k]) if hits.hit[k] and hits.distance[k] < 80 else None
+    for n, measured in measured_depths(skull_landmarks, normals, truth).items():
         table = table_depths.get(n)
         diff = None if measured is None or table is None else round(table - measured, 2)
         rows.append({"id": n, "table_mm": table, "measured_mm": None if measured is None else round(measured, 2),

@@ -91,6 +91,44 @@ class DepthTable:
         return out
 
 
+#: What a depth measured on the case's own CT says about itself, wherever it is recorded.
+VALIDATION_ONLY = ("VALIDATION ONLY: tissue depths measured on this CT's own skin (perfect depths) - the face was "
+                   "in the scan; never for casework")
+
+
+@dataclass
+class MeasuredDepths(DepthTable):
+    """Depths measured on the case's own skin along each landmark's depth direction (`measured`: id -> mm, None
+    where the ray met no skin), the `base` table standing in where nothing was measured. For validation: what
+    the method reaches when the table is perfect."""
+
+    measured: dict[str, float | None] = field(default_factory=dict)
+    base: DepthTable | None = None
+
+    @property
+    def single_column(self) -> bool:
+        return True
+
+    def depth(self, landmark_id: str, *, sex: str, build: str, allow_fallback: bool = True) -> tuple[float, str]:
+        value = self.measured.get(landmark_id)
+        if value is not None:
+            return value, "measured on this CT's skin along the fit's depth direction (validation only)"
+        if self.base is None:
+            raise TableError(f"no skin met along {landmark_id!r}'s depth direction and no table to stand in")
+        v, source = self.base.depth(landmark_id, sex=sex, build=build, allow_fallback=allow_fallback)
+        return v, f"no skin met along the depth direction: {source}"
+
+    def sd(self, landmark_id: str, *, allow_fallback: bool = True) -> tuple[float, str] | None:
+        return None if self.measured.get(landmark_id) is not None or self.base is None else \
+            self.base.sd(landmark_id, allow_fallback=allow_fallback)
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "validation_only": VALIDATION_ONLY,
+                "measured_mm": {k: None if v is None else round(v, 2) for k, v in self.measured.items()},
+                "stand_in": None if self.base is None else self.base.describe(),
+                "sex_and_build": "do not apply: the depths are this head's own"}  # fmt: skip
+
+
 def _base(landmark_id: str) -> str:
     return landmark_id.rsplit("_", 1)[0] if landmark_id.endswith(("_L", "_R")) else landmark_id
 

@@ -101,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--build", choices=("slender", "normal", "obese"), default="normal", help="table column: build")
     rc.add_argument("--exclude", default="", help="comma-separated landmark ids to leave out, e.g. spm2,sbm2")
     rc.add_argument("--no-fallback", action="store_true", help="a landmark without a table value is an error")
+    rc.add_argument("--depths-from-ct", action="store_true",
+                    help="VALIDATION ONLY: measure each landmark's depth on this CT's own skin along the fit's "
+                         "direction and fit with those (perfect depths: what the method reaches when the table is "
+                         "right; never for casework)")
     rc.add_argument("--no-extra", action="store_true", help="no automatic extra landmarks (paper section 4.2)")
     rc.add_argument("--no-hints", action="store_true", help="ignore the guides (paper section 4.3)")
     rc.add_argument("--nose-tip", choices=("krogman", "rynn2010"), default="krogman", help="nose tip rule")
@@ -238,7 +242,7 @@ def _reconstruct_case(args: argparse.Namespace):
                         allow_fallback=not args.no_fallback)  # fmt: skip
     fit = FitChoice(hints=None if args.no_hints else HintOptions(nose_tip=args.nose_tip, mouth=args.mouth),
                     extra_landmarks=not args.no_extra, normal_radius_mm=args.normal_radius,
-                    direction_overrides=tuple(args.direction))  # fmt: skip
+                    direction_overrides=tuple(args.direction), depths_from_ct=args.depths_from_ct)  # fmt: skip
     return Case.open(args.input, extract=ExtractChoice(series_uid=args.series), table=table, fit=fit)
 
 
@@ -261,10 +265,14 @@ def print_reconstruction(record: dict, out: Path, *, preview: bool) -> None:
         say(f"automatic landmarks: {len(auto['undefined'])} undefined ({', '.join(auto['undefined']) or 'none'}), "
               f"{len(auto['low_confidence'])} below confidence {LOW_CONFIDENCE:g} "
               f"({', '.join(auto['low_confidence']) or 'none'})")
-    pooled = "sex_and_build" in record["table"]
-    say(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; "
-          f"table {record['table']['name']} " + ("(pooled: sex and build do not apply)" if pooled else
-                                                 f"{p['sex']} {p['build']}"))  # fmt: skip
+    if record.get("validation_only"):
+        say(f"*** {record['validation_only']} ***")
+    name = record["table"]["name"]
+    columns = ("(pooled: sex and build do not apply)" if "sex_and_build" in record["table"]
+               else f"{p['sex']} {p['build']}")  # fmt: skip
+    depths = (f"depths measured on this CT ({name} {columns} only where no skin was met)" if p.get("depths_from_ct")
+              else f"table {name} {columns}")  # fmt: skip
+    say(f"landmarks {len(record['skull_landmarks'])} + extra {record['extra_landmarks']['count']}; {depths}")
     for st in record["skin_skull"]:
         say(f"  after {st['stage']:<16} skin inside bone {st['area_inside_bone_mm2']:>8.0f} mm2, "
               f"max depth {st['max_depth_inside_bone_mm']:.1f} mm")  # fmt: skip
@@ -291,6 +299,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def print_evaluation(m: dict, report, folder: Path) -> None:
     if report.pdf_problem:
         say(f"facerecon: {report.pdf_problem}", file=sys.stderr)
+    if m.get("validation_only"):
+        say(f"*** {m['validation_only']} ***")
     say(f"face, reconstruction -> true skin ({m['sign']}):")
     say(f"  {m['within_2_5mm_pct']:.1f} % within 2.5 mm, {m['within_5mm_pct']:.1f} % within 5 mm, "
           f"mean |d| {m['mean_abs_mm']:.2f} mm, mean signed {m['mean_signed_mm']:+.2f} mm, "

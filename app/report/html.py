@@ -358,7 +358,8 @@ def write_report(folder: Path, *, evaluation: Evaluation, recon: Mesh, truth_ski
     signed = evaluation.recon_signed
     t = metrics.get("truth_to_reconstruction", {})
     parts = ReportContent(
-        title=f"facerecon evaluation — {folder.name}",
+        title=f"facerecon evaluation — {folder.name}"
+        + (" — VALIDATION ONLY: depths measured on this CT (perfect depths)" if record.get("validation_only") else ""),
         headline=f"{_num(metrics.get('within_2_5mm_pct'), '.1f')} %",
         figures=_figures(metrics),
         truth_headline=f"{_num(t.get('within_2_5mm_pct'), '.1f')} %",

@@ -120,6 +120,8 @@ class FitChoice:
     extra_landmarks: bool = True
     normal_radius_mm: float = 5.0
     direction_overrides: tuple[tuple[str, tuple[float, float, float]], ...] = ()
+    #: Validation only: the depths measured on the case's own skin along the fit's directions (perfect depths).
+    depths_from_ct: bool = False
 
     def __post_init__(self) -> None:
         pairs = dict(self.direction_overrides).items()

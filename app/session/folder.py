@@ -163,7 +163,8 @@ def case_document(case: Case, hashes: dict[str, str]) -> dict[str, Any]:
                   "version": {"name": table.name, "sha256": table.sha256}},  # fmt: skip
         "fit": {"hints": None if f.hints is None else f.hints.__dict__, "extra_landmarks": f.extra_landmarks,
                 "normal_radius_mm": f.normal_radius_mm, "direction_overrides": [[k, list(v)] for k, v in
-                                                                                f.direction_overrides]},  # fmt: skip
+                                                                                f.direction_overrides],
+                "depths_from_ct": f.depths_from_ct},  # fmt: skip
         "template": {"version": case.template.info.get("version"), "source": case.template.info.get("source")},
         "landmarks": {n: {"status": lm.status, "point_lps": lm.point_lps, "confidence": lm.confidence,
                           "reason": lm.reason} for n, lm in case.landmarks.items()},  # fmt: skip
@@ -265,7 +266,8 @@ def _case_from(doc: dict[str, Any], folder: Path) -> Case:
         extract=ExtractChoice(**doc["extract"]),
         table=TableChoice(t["table"], t["sex"], t["build"], t["csv"], tuple(t["exclude"]), t["allow_fallback"]),
         fit=FitChoice(None if f["hints"] is None else HintOptions(**f["hints"]), f["extra_landmarks"],
-                      f["normal_radius_mm"], tuple((k, tuple(v)) for k, v in f["direction_overrides"])),
+                      f["normal_radius_mm"], tuple((k, tuple(v)) for k, v in f["direction_overrides"]),
+                      bool(f.get("depths_from_ct", False))),
     )
     case.input_record = inp
     if doc.get("field_of_view"):
@@ -426,7 +428,8 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
                     extract=ExtractChoice(series_uid=p.get("series_uid"), skin_hu=exact["skin"],
                                           bone_hu=exact["bone"]),
                     table=TableChoice(p.get("table", record["table"]["name"]), p["sex"], p["build"],
-                                      p.get("table_csv"), tuple(p["exclude"]), p["allow_fallback"]))
+                                      p.get("table_csv"), tuple(p["exclude"]), p["allow_fallback"]),
+                    fit=FitChoice(depths_from_ct=bool(p.get("depths_from_ct", False))))
         mesh = read_ply(folder / "reconstruction.ply")
         landmarks = read_markups(folder / "skull_landmarks.mrk.json")
         depths = record.get("depths", {})

@@ -18,6 +18,7 @@ import numpy as np
 from facerecon.fitting.autolandmarks import Detection
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
+from facerecon.fitting.tables import VALIDATION_ONLY
 from facerecon.resources import resource_path
 from facerecon.volume.files import atomic_write_bytes
 from facerecon.volume.mesh import Mesh, write_ply
@@ -256,6 +257,7 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
     t, f = case.table_choice, case.fit_choice
     return {
         "tool": "facerecon reconstruct",
+        **({"validation_only": VALIDATION_ONLY} if f.depths_from_ct else {}),
         "input": input_record(case),
         "landmarks_file": landmark_source(case),
         "guides_file": guides_source(case),
@@ -264,6 +266,7 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
             "sex": t.sex, "build": t.build, "exclude": list(t.exclude), "allow_fallback": t.allow_fallback,
             "normal_radius_mm": f.normal_radius_mm, "extra_landmarks": f.extra_landmarks,
             "direction_overrides": {k: list(v) for k, v in f.direction_overrides},
+            "depths_from_ct": f.depths_from_ct,
             "hints": None if f.hints is None else f.hints.__dict__, "series_uid": case.extract_choice.series_uid,
             "thresholds": case.surfaces.thresholds.as_dict(), "skull_triangles": case.surfaces.skull.n_triangles,
             # Unrounded, so that `evaluate` on this folder extracts the very skin this fit saw (a level 0.005 HU
@@ -334,6 +337,7 @@ def truth_record(case: Case) -> dict[str, Any]:
 def metrics_record(case: Case, *, inputs: dict[str, Any]) -> dict[str, Any]:
     cmp_ = case.comparison
     return {
+        **({"validation_only": VALIDATION_ONLY} if case.fit_choice.depths_from_ct else {}),
         **cmp_.evaluation.metrics,
         "landmarks": cmp_.landmark_depths,
         "units": "mm",

@@ -21,13 +21,14 @@ import numpy as np
 
 from facerecon.fitting.autolandmarks import Detection, DetectOptions, FieldOfView, LandmarkError, detect_landmarks
 from facerecon.fitting.evaluate import evaluate as evaluate_surfaces
-from facerecon.fitting.evaluate import summary, true_depths
+from facerecon.fitting.evaluate import measured_depths, summary, true_depths
 from facerecon.fitting.geometry import ClosestPoint
 from facerecon.fitting.hints import Guides
-from facerecon.fitting.reconstruct import Reconstruction, ReconstructionError, reconstruct
+from facerecon.fitting.reconstruct import Reconstruction, ReconstructionError, depth_directions, reconstruct
 from facerecon.fitting.reconstruct import refit as refit_core
 from facerecon.fitting.skull_atlas import load_atlas
 from facerecon.fitting.skull_parts import isolate_skull
+from facerecon.fitting.tables import DepthTable, MeasuredDepths
 from facerecon.volume.errors import FaceReconError
 from facerecon.volume.io import load_volume
 from facerecon.volume.model import Volume
@@ -154,12 +155,13 @@ def fit(case: Case, *, progress: Progress | None = None, cancel: CancelToken | N
     landmarks = case.landmark_set()
     if not case.defined_landmarks():
         raise StepError("no skull landmarks are placed; place them or run the automatic landmarks first")
-    table, template = case.table, case.template
+    template = case.template
     mon(0.7, "fitting the template")
     t = time.perf_counter()
     ctx = case.skull_context()
     t_ctx = time.perf_counter() - t
     t = time.perf_counter()
+    table = depth_table(case, ctx, landmarks)
     result = reconstruct(ctx, landmarks, template, table, case.reconstruct_options(), case.guides)
     t_fit = time.perf_counter() - t
     mon(0.9, "comparing with the true skin")
@@ -169,6 +171,20 @@ def fit(case: Case, *, progress: Progress | None = None, cancel: CancelToken | N
     case.mark_made("reconstruction")
     _timed(case, "fit", t0, skull_context=t_ctx, reconstruct=t_fit, versus_true_skin=time.perf_counter() - t)
     return result
+
+
+def depth_table(case: Case, ctx, landmarks, *, from_ct: bool | None = None) -> DepthTable:
+    """The depths the fit uses: the case's table, or (`from_ct`, by default the fit choice's `depths_from_ct`)
+    each landmark's depth measured on the case's own skin along the direction the fit uses (left and right
+    apart), the table standing in where the ray meets no skin. For validation only: it says so wherever it goes."""
+    table = case.table
+    if not (case.fit_choice.depths_from_ct if from_ct is None else from_ct):
+        return table
+    options = case.reconstruct_options()
+    names = [n for n in landmarks.names if n in landmarks]
+    directions = depth_directions(ctx, options, names, np.array([landmarks[n] for n in names]))
+    measured = measured_depths(landmarks, dict(zip(names, directions, strict=True)), case.surfaces.skin)
+    return MeasuredDepths("ct-measured", {}, {}, measured=measured, base=table)
 
 
 def refit(case: Case, landmark: str | None = None, skull_point_lps: np.ndarray | None = None, *,

@@ -131,6 +131,32 @@ def test_the_pooled_ttable_ignores_sex_and_build_and_says_where_each_depth_came_
     assert depths["mp_L"]["source"].startswith("fallback: ttable2023 zy")
 
 
+def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit, tmp_path, capsys):
+    """`--depths-from-ct` (validation only): each landmark's depth is measured on the CT's own skin along the
+    direction the fit uses, so its skin target lies on that skin (the hint rules then move sd and id); the
+    record, the metrics and the printout say loudly that this is not casework."""
+    from facerecon.fitting.geometry import ClosestPoint
+    from facerecon.fitting.tables import VALIDATION_ONLY
+
+    out = tmp_path / "perfect"
+    assert main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--depths-from-ct",
+                 "--landmarks", str(SAMPLE / "skull_landmarks.mrk.json"), "--guides", str(SAMPLE / "guides.json"),
+                 "--no-preview"]) == 0  # fmt: skip
+    assert VALIDATION_ONLY in capsys.readouterr().out
+    record = json.loads((out / "reconstruction.json").read_text())
+    assert record["validation_only"] == VALIDATION_ONLY and record["parameters"]["depths_from_ct"] is True
+    measured = [n for n, d in record["depths"].items() if d["source"].startswith("measured on this CT")]
+    assert len(measured) >= 34, record["depths"]  # rays that meet no skin keep the table's value, and say so
+    names = [n for n in measured if n not in ("sd", "id")]
+    d, _, _ = ClosestPoint(sample_fit["surfaces"].skin).query(np.array([record["skin_targets"][n] for n in names]))
+    assert d.max() < 0.05, dict(zip(names, d.round(3), strict=True))
+    # The table's depths on this obese cadaver are far too thin; its own depths bring the face to the skin.
+    assert record["versus_true_skin"]["within_2_5mm_pct"] > 50  # measured 63.5 % (table F normal: ~20 %)
+    assert main(["evaluate", str(out)]) == 0
+    assert json.loads((out / "metrics.json").read_text())["validation_only"] == VALIDATION_ONLY
+    assert "VALIDATION ONLY" in (out / "report.html").read_text()
+
+
 def test_moving_one_landmark_rewarps(sample_fit):
     f = sample_fit
     result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
