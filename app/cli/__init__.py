@@ -312,6 +312,13 @@ def print_evaluation(m: dict, report, folder: Path) -> None:
         if r.get("n"):
             say(f"  {name:<9} {r['within_2_5mm_pct']:5.1f} % within 2.5 mm, "
                   f"mean signed {r['mean_signed_mm']:+6.2f} mm")  # fmt: skip
+    if "decomposition" in m:
+        dec = m["decomposition"]
+        say(f"error decomposition ({dec['note']}): % within 2.5 mm, table -> perfect depths")
+        for name, r in [("face", dec["face"]), *dec["regions"].items()]:
+            t, q = r["table"], r["perfect_depths"]
+            say(f"  {name:<9} {t['within_2_5mm_pct']:5.1f} % -> {q['within_2_5mm_pct']:5.1f} %, "
+                f"mean |d| {t['mean_abs_mm']:.2f} -> {q['mean_abs_mm']:.2f} mm")
     pdf = ", report.pdf" if report.pdf is not None else ""
     say(f"wrote {folder}/metrics.json, error_map.ply, distances.csv, report.html{pdf}")
 

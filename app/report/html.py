@@ -220,6 +220,19 @@ def _regions_table(regions: dict[str, dict]) -> str:
             f"<th>within 2.5 mm (%)</th><th>within 5 mm (%)</th></tr></thead>{''.join(rows)}</table>")  # fmt: skip
 
 
+def _decomposition_table(dec: dict | None) -> str:
+    """The perfect-depth decomposition (`evaluate` of a `--depths-from-ct` reconstruction), or nothing."""
+    if not dec:
+        return ""
+    rows = [f"<tr><td>{_e(name)}</td><td>{r['table']['within_2_5mm_pct']:.1f}</td>"
+            f"<td>{r['perfect_depths']['within_2_5mm_pct']:.1f}</td><td>{r['table']['mean_abs_mm']:.2f}</td>"
+            f"<td>{r['perfect_depths']['mean_abs_mm']:.2f}</td></tr>"
+            for name, r in [("face", dec["face"]), *dec["regions"].items()]]  # fmt: skip
+    return (f"</p><p><b>Error decomposition</b> ({_e(dec['note'])}):</p><table class=\"data\"><thead><tr><th>region"
+            "</th><th>table: within 2.5 mm (%)</th><th>perfect depths: within 2.5 mm (%)</th><th>table: mean |d| (mm)"
+            f"</th><th>perfect depths: mean |d| (mm)</th></tr></thead>{''.join(rows)}</table><p>")  # fmt: skip
+
+
 def _landmarks_table(rows: list[dict]) -> str:
     if not rows:
         return "<p>No landmark depths recorded.</p>"
@@ -381,7 +394,8 @@ the reconstruction misses.""",
         histogram=histogram_svg(signed, recon.vertex_areas()),
         histogram_note="Face vertices of the reconstruction, weighted by their surface area.",
         regions=_regions_table(metrics.get("regions", {})).replace("<table>", '<table class="data">', 1),
-        regions_note=f"Highlighted: |mean signed| &gt; {WITHIN_MM:g} mm.",
+        regions_note=f"Highlighted: |mean signed| &gt; {WITHIN_MM:g} mm."
+        + _decomposition_table(metrics.get("decomposition")),
         landmarks=_landmarks_table(metrics.get("landmarks", [])).replace("<table>", '<table class="data">', 1),
         provenance=_provenance_table(metrics, record),
     )

@@ -429,7 +429,10 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
                                           bone_hu=exact["bone"]),
                     table=TableChoice(p.get("table", record["table"]["name"]), p["sex"], p["build"],
                                       p.get("table_csv"), tuple(p["exclude"]), p["allow_fallback"]),
-                    fit=FitChoice(depths_from_ct=bool(p.get("depths_from_ct", False))))
+                    fit=FitChoice(None if p.get("hints") is None else HintOptions(**p["hints"]),
+                                  p.get("extra_landmarks", True), p.get("normal_radius_mm", 5.0),
+                                  tuple((k, tuple(v)) for k, v in p.get("direction_overrides", {}).items()),
+                                  bool(p.get("depths_from_ct", False))))  # fmt: skip
         mesh = read_ply(folder / "reconstruction.ply")
         landmarks = read_markups(folder / "skull_landmarks.mrk.json")
         depths = record.get("depths", {})
@@ -437,6 +440,13 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
         raise CaseFolderError(f"{record_path}: not a reconstruction record ({exc})") from None
     case.input_record = {k: v for k, v in record["input"].items() if k != "format"}
     case.set_landmark_set(landmarks, {"kind": "file", "path": str(folder / "skull_landmarks.mrk.json")})
+    # The guides the fit used (a file named in the record, or the measured ones the folder keeps), for a fit
+    # made again with the same choices (the perfect-depth decomposition).
+    g = record.get("guides_file") or {}
+    guides_path = Path(g["path"]) if g.get("path") else folder / "guides.json"
+    if g and guides_path.is_file():
+        case.set_guides(load_guides(guides_path), {"kind": "file", "path": str(guides_path),
+                                                   "sha256": g.get("sha256")})  # fmt: skip
     empty = LandmarkSet([], np.zeros((0, 3)))
     case.reconstruction = Reconstruction(mesh, landmarks.defined(), empty, depths, record.get("extra_landmarks", {}),
                                          record.get("hints", []), record.get("skin_skull", []),

@@ -155,14 +155,12 @@ def fit(case: Case, *, progress: Progress | None = None, cancel: CancelToken | N
     landmarks = case.landmark_set()
     if not case.defined_landmarks():
         raise StepError("no skull landmarks are placed; place them or run the automatic landmarks first")
-    template = case.template
     mon(0.7, "fitting the template")
     t = time.perf_counter()
     ctx = case.skull_context()
     t_ctx = time.perf_counter() - t
     t = time.perf_counter()
-    table = depth_table(case, ctx, landmarks)
-    result = reconstruct(ctx, landmarks, template, table, case.reconstruct_options(), case.guides)
+    result = _reconstruct(case, ctx, landmarks)
     t_fit = time.perf_counter() - t
     mon(0.9, "comparing with the true skin")
     t = time.perf_counter()
@@ -171,6 +169,11 @@ def fit(case: Case, *, progress: Progress | None = None, cancel: CancelToken | N
     case.mark_made("reconstruction")
     _timed(case, "fit", t0, skull_context=t_ctx, reconstruct=t_fit, versus_true_skin=time.perf_counter() - t)
     return result
+
+
+def _reconstruct(case: Case, ctx, landmarks, *, from_ct: bool | None = None) -> Reconstruction:
+    return reconstruct(ctx, landmarks, case.template, depth_table(case, ctx, landmarks, from_ct=from_ct),
+                       case.reconstruct_options(), case.guides)  # fmt: skip
 
 
 def depth_table(case: Case, ctx, landmarks, *, from_ct: bool | None = None) -> DepthTable:
@@ -262,12 +265,41 @@ def evaluate(case: Case, *, progress: Progress | None = None, cancel: CancelToke
     depths = {k: v["depth_mm"] for k, v in result.depths.items()}
     normals = {k: v["normal"] for k, v in result.depths.items()}
     rows = true_depths(landmarks, normals, depths, skin)
+    if case.fit_choice.depths_from_ct:
+        mon(0.95, "the table's fit beside the perfect depths")
+        if case.volume is None and case.input is not None and case.input.exists():
+            load(case)  # the skin-skull check asks the CT itself
+        with_table = _reconstruct(case, case.skull_context(), landmarks, from_ct=False)
+        evaluation.metrics["decomposition"] = decomposition(
+            evaluate_surfaces(with_table.mesh, skin, landmarks).metrics, evaluation.metrics)
     comparison = TrueSkinComparison(evaluation, rows, truth, thresholds.as_dict(), skin)
     case.comparison = comparison
     case.mark_made("evaluation")
     _timed(case, "evaluate", t0)
     tick(progress, 1.0, "evaluation done")
     return comparison
+
+
+DECOMPOSITION_NOTE = ("the same landmarks, directions and fit with the table's depths and with the depths measured "
+                      "on this CT: the perfect-depth error is the method's (the shape between the landmarks), the "
+                      "difference is the table's")
+
+
+def decomposition(table: dict, perfect: dict) -> dict:
+    """The face's and each region's error with the table's depths beside the perfect depths' (`evaluate` metrics
+    of both fits): how much of the error is the table's and how much the method's."""
+    keys = ("within_2_5mm_pct", "mean_abs_mm", "mean_signed_mm")
+
+    def row(t, p):
+        out = {"table": {k: t.get(k) for k in keys}, "perfect_depths": {k: p.get(k) for k in keys}}
+        if t.get("mean_abs_mm") is not None and p.get("mean_abs_mm") is not None:
+            out["table_share_of_mean_abs_mm"] = round(t["mean_abs_mm"] - p["mean_abs_mm"], 3)
+        return out
+
+    regions = {n: row(table["regions"].get(n, {}), r) for n, r in perfect.get("regions", {}).items() if r.get("n")}
+    return {"note": DECOMPOSITION_NOTE, "face": row(table, perfect),
+            "truth_to_reconstruction": row(table["truth_to_reconstruction"], perfect["truth_to_reconstruction"]),
+            "regions": regions}
 
 
 def _differs(a: Path, b: Path | None) -> bool:

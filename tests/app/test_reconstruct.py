@@ -131,10 +131,11 @@ def test_the_pooled_ttable_ignores_sex_and_build_and_says_where_each_depth_came_
     assert depths["mp_L"]["source"].startswith("fallback: ttable2023 zy")
 
 
-def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit, tmp_path, capsys):
+def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit, cli_run, tmp_path, capsys):
     """`--depths-from-ct` (validation only): each landmark's depth is measured on the CT's own skin along the
     direction the fit uses, so its skin target lies on that skin (the hint rules then move sd and id); the
-    record, the metrics and the printout say loudly that this is not casework."""
+    record, the metrics and the printout say loudly that this is not casework; `evaluate` sets the table's fit
+    with the same choices beside it, region by region (the error decomposition)."""
     from facerecon.fitting.geometry import ClosestPoint
     from facerecon.fitting.tables import VALIDATION_ONLY
 
@@ -153,8 +154,24 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
     # The table's depths on this obese cadaver are far too thin; its own depths bring the face to the skin.
     assert record["versus_true_skin"]["within_2_5mm_pct"] > 50  # measured 63.5 % (table F normal: ~20 %)
     assert main(["evaluate", str(out)]) == 0
-    assert json.loads((out / "metrics.json").read_text())["validation_only"] == VALIDATION_ONLY
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["validation_only"] == VALIDATION_ONLY
     assert "VALIDATION ONLY" in (out / "report.html").read_text()
+    # The decomposition's table side is the ordinary fit with the same landmarks, guides and choices (the
+    # `cli_run` folder: Rhine & Moore F normal), evaluated the same way; perfect depths beat it on the face
+    # (measured 23.1 % -> 61.4 %) and in every region but the forehead, where the table is already right.
+    table_folder, _ = cli_run
+    if not (table_folder / "metrics.json").is_file():
+        assert main(["evaluate", str(table_folder)]) == 0
+    plain = json.loads((table_folder / "metrics.json").read_text())
+    dec = metrics["decomposition"]
+    assert dec["face"]["table"]["within_2_5mm_pct"] == pytest.approx(plain["within_2_5mm_pct"], abs=0.05)
+    assert dec["face"]["perfect_depths"]["within_2_5mm_pct"] == metrics["within_2_5mm_pct"]
+    assert dec["face"]["table_share_of_mean_abs_mm"] > 3.0  # measured 4.1 mm of the 7.4 mm mean |d|
+    better = [n for n, r in dec["regions"].items()
+              if r["perfect_depths"]["within_2_5mm_pct"] > r["table"]["within_2_5mm_pct"]]  # fmt: skip
+    assert set(dec["regions"]) - set(better) <= {"forehead"}, dec["regions"]
+    assert "Error decomposition" in (out / "report.html").read_text()
 
 
 def test_moving_one_landmark_rewarps(sample_fit):
