@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import statistics
 import tempfile
@@ -33,6 +34,8 @@ TARGETS = {
     "landmarks_after_extract_s_max": 5.0,
     "landmarks_mean_error_mm_max": 3.0,
     "landmarks_max_error_mm_max": 8.0,
+    "perfect_depths_within_2_5mm_pct_goal": 75.0,  # true skin -> reconstruction, both development heads
+    "normal_build_within_2_5mm_pct_goal": 55.0,  # automatic, the right table and build, a normal-build head
     "held_out_mean_error_mm_max": 2.0,  # automatic landmarks on a head the reference skull was not built from
     "held_out_max_error_mm_max": 6.0,
     "case_to_report_s_max": 15.0,
@@ -407,6 +410,42 @@ def bench_planning_ct(folder: Path) -> tuple[dict[str, float], dict]:
     print("automatic landmarks held out (leave-one-out on the sample and rt-head-chus082) ...")
     held_seconds, info["landmarks_held_out"] = bench_landmarks_held_out(case)
     seconds.update(held_seconds)
+    print("the face between the landmarks: tables and perfect depths on rt-head-chus082 ...")
+    face_seconds, face = bench_face_between_landmarks([("rt-head-chus082", case, "normal")])
+    seconds.update(face_seconds)
+    info["face_between_landmarks"] = face
+    return seconds, info
+
+
+def bench_face_between_landmarks(heads: list[tuple[str, Any, str]]) -> tuple[dict[str, float], dict]:
+    """The face between the landmarks on the development heads (`heads`: label, a case with its automatic
+    landmarks placed, its build): % of the true outer face within 2.5 mm (true skin -> reconstruction, the
+    stricter direction) and the median distance, with the tables' depths (Rhine & Moore normal and the head's
+    build, the 2023 T-Table) and with perfect depths (measured on the same CT), and the folds left."""
+    from facerecon.session import TableChoice, steps
+
+    seconds, info = {}, {}
+    for label, case, build in heads:
+        rows = {}
+        variants = [("rhine1984 normal", TableChoice(sex="F", build="normal"), False),
+                    (f"rhine1984 {build}", TableChoice(sex="F", build=build), False),
+                    ("ttable2023", TableChoice(table="ttable2023", sex="F"), False),
+                    ("perfect depths", TableChoice(sex="F", build=build), True)]  # fmt: skip
+        fit0 = case.fit_choice
+        t = time.perf_counter()
+        for name, table, from_ct in variants:
+            if name in rows:
+                continue
+            case.set_table_choice(table)
+            case.set_fit_choice(dataclasses.replace(fit0, depths_from_ct=from_ct))
+            r = steps.fit(case)
+            m = steps.evaluate(case).evaluation.metrics
+            tr = m["truth_to_reconstruction"]
+            rows[name] = {"truth_within_2_5mm_pct": tr["within_2_5mm_pct"], "truth_median_mm": tr["median_abs_mm"],
+                          "within_2_5mm_pct": m["within_2_5mm_pct"], "folds_left": r.folds.get("triangles")}
+        case.set_fit_choice(fit0)
+        seconds[f"face_between_landmarks.{label}"] = time.perf_counter() - t
+        info[label] = {"build": build, "sex": "F", "landmarks": "automatic", "rows": rows}
     return seconds, info
 
 
@@ -461,7 +500,8 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     from skimage import measure
 
     from facerecon import jobs
-    from facerecon.session import Case
+    from facerecon.resources import resource_path
+    from facerecon.session import Case, steps
     from facerecon.volume import _vtk
     from facerecon.volume.io import load_volume
     from facerecon.volume.surfaces import choose_thresholds
@@ -530,6 +570,12 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         print("the real planning CT (rt-head-chus082), fully automatic ...")
         pl_seconds, pl_info = bench_planning_ct(planning)
         seconds.update(pl_seconds)
+    print("the face between the landmarks: tables and perfect depths on the sample ...")
+    sample_case = Case.open(resource_path("samples", "vhf", "vhf_head_1mm.mha"))
+    steps.detect(sample_case)
+    face_seconds, face = bench_face_between_landmarks([("sample", sample_case, "obese")])
+    seconds.update(face_seconds)
+    face.update(pl_info.get("face_between_landmarks", {}))
     print("the whole chain on the DICOM series, one case ...")
     ch_seconds, ch_ratios, ch_info = bench_case_to_report(dicom, repeat)
     seconds.update(ch_seconds)
@@ -544,6 +590,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         "accuracy": ev_info,
         "case_to_report": ch_info,
         "planning_ct": pl_info,
+        "face_between_landmarks": face,
         "gui": gui,
         "targets": TARGETS,
         "input": str(dicom),
@@ -622,6 +669,18 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
                            if label.endswith("held_out") else "")  # fmt: skip
                 print(f"landmarks {label}: {e['compared']} compared, mean {e['mean_mm']} mm, median "
                       f"{e['median_mm']} mm, max {e['max_mm']} mm ({verdict}worst {_worst(e)})")  # fmt: skip
+    for label, f in face.items():
+        rows = f["rows"]
+        perfect = rows["perfect depths"]["truth_within_2_5mm_pct"]
+        best = max((r["truth_within_2_5mm_pct"], n) for n, r in rows.items() if n != "perfect depths")
+        print(f"face between the landmarks, {label} ({f['build']} build, automatic landmarks; true skin -> "
+              "reconstruction): " + "; ".join(f"{n} {r['truth_within_2_5mm_pct']} % (median {r['truth_median_mm']} "
+                                              f"mm, folds {r['folds_left']})" for n, r in rows.items()))
+        print(f"  goals: perfect depths >= {TARGETS['perfect_depths_within_2_5mm_pct_goal']:g} % -> "
+              f"{'met' if perfect >= TARGETS['perfect_depths_within_2_5mm_pct_goal'] else 'MISSED'}"
+              + (f"; best table ({best[1]}) >= {TARGETS['normal_build_within_2_5mm_pct_goal']:g} % on a normal "
+                 f"build -> {'met' if best[0] >= TARGETS['normal_build_within_2_5mm_pct_goal'] else 'MISSED'}"
+                 if f["build"] == "normal" else ""))  # fmt: skip
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         write_json(json_path, result)
