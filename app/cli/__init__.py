@@ -125,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     va.add_argument("--landmarks-dir", type=Path, help="folder with <case>.mrk.json (and <case>.guides.json); "
                     "cases without one are landmarked automatically")
     va.add_argument("--table", default="rhine1984", choices=tuple(SHIPPED), help="shipped tissue-depth table")
+    va.add_argument("--depths-from-ct", action="store_true", help="VALIDATION ONLY: perfect depths (see reconstruct); "
+                    "each row also gives the table's fit (table_within_2_5mm_pct)")
     va.add_argument("--sex", choices=("F", "M"), default="F")
     va.add_argument("--build", choices=("slender", "normal", "obese"), default="normal")
     va.add_argument("--workers", type=_positive_int, help="worker processes (default: one per core)")
@@ -327,7 +329,10 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from facerecon.cli.validate import run_validate
 
     summary = _run("validate", run_validate, args.inputs, args.out, landmarks_dir=args.landmarks_dir, sex=args.sex,
-                   build=args.build, table=args.table, workers=args.workers, scheduler=args.scheduler)  # fmt: skip
+                   build=args.build, table=args.table, depths_from_ct=args.depths_from_ct, workers=args.workers,
+                   scheduler=args.scheduler)  # fmt: skip
+    if summary.get("validation_only"):
+        say(f"*** {summary['validation_only']} ***")
     say(f"{summary['ok']} of {summary['cases']} cases ok ({summary['parallel']}, {summary['seconds']:.0f} s)")
     if "within_2_5mm_pct" in summary:
         w = summary["within_2_5mm_pct"]

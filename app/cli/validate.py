@@ -21,13 +21,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from facerecon.fitting.tables import VALIDATION_ONLY
 from facerecon.session import FaceReconError
 from facerecon.session.provenance import environment, write_json
 from facerecon.volume.files import atomic_write_bytes, check_writable_folder, result_set
 
 COLUMNS = ("case", "status", "within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm",
-           "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "landmarks", "undefined_landmarks",
-           "low_confidence_landmarks", "seconds", "input", "error")  # fmt: skip
+           "median_abs_mm", "p95_abs_mm", "hausdorff_mm", "truth_within_2_5mm_pct", "table_within_2_5mm_pct",
+           "landmarks", "undefined_landmarks", "low_confidence_landmarks", "seconds", "input", "error")  # fmt: skip
 SUMMARY_FILES = ("cases.csv", "summary.json")
 SUMMARY_KEYS = ("within_2_5mm_pct", "within_5mm_pct", "mean_abs_mm", "mean_signed_mm", "rms_mm", "hausdorff_mm")
 
@@ -66,19 +67,22 @@ def discover_cases(inputs: list[Path], landmarks_dir: Path | None) -> list[Case]
     return cases
 
 
-def run_case(case: Case, out_dir: str, sex: str, build: str, table: str = "rhine1984") -> dict[str, Any]:
+def run_case(case: Case, out_dir: str, sex: str, build: str, table: str = "rhine1984",
+             depths_from_ct: bool = False) -> dict[str, Any]:  # fmt: skip
     """Reconstruct and evaluate one case into ``out_dir/<case>`` (one session case: the CT is read and segmented
-    once); a row for the table (errors included)."""
+    once); a row for the table (errors included). With `depths_from_ct` (validation only) the fit uses the depths
+    measured on the case's own skin and the row also gives the table's fit beside it (`table_within_2_5mm_pct`)."""
     from facerecon import jobs
     from facerecon.session import Case as SessionCase
-    from facerecon.session import TableChoice
+    from facerecon.session import FitChoice, TableChoice
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"case": case.name, "input": str(case.input),
                            "landmarks": "file" if case.landmarks else "automatic"}  # fmt: skip
     folder = Path(out_dir) / case.name
     try:
-        session = SessionCase.open(case.input, table=TableChoice(table=table, sex=sex, build=build))
+        session = SessionCase.open(case.input, table=TableChoice(table=table, sex=sex, build=build),
+                                   fit=FitChoice(depths_from_ct=depths_from_ct))  # fmt: skip
         record = jobs.reconstruct(session, folder, landmarks_file=case.landmarks, guides_file=case.guides,
                                   preview=False)  # fmt: skip
         source = record["landmarks_file"]
@@ -90,6 +94,8 @@ def run_case(case: Case, out_dir: str, sex: str, build: str, table: str = "rhine
             row["error"] = report.pdf_problem
         row.update({k: m[k] for k in SUMMARY_KEYS + ("median_abs_mm", "p95_abs_mm")})
         row["truth_within_2_5mm_pct"] = m["truth_to_reconstruction"]["within_2_5mm_pct"]
+        if "decomposition" in m:
+            row["table_within_2_5mm_pct"] = m["decomposition"]["face"]["table"]["within_2_5mm_pct"]
         row["status"] = "ok"
     except (FaceReconError, ValueError, RuntimeError, OSError) as exc:  # user-facing errors: one line
         row.update(status="error", error=str(exc).splitlines()[0])
@@ -121,8 +127,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = None, sex: str = "F",
-                 build: str = "normal", table: str = "rhine1984", workers: int | None = None,
-                 scheduler: str | None = None,
+                 build: str = "normal", table: str = "rhine1984", depths_from_ct: bool = False,
+                 workers: int | None = None, scheduler: str | None = None,
                  progress=None) -> dict[str, Any]:  # fmt: skip
     """Run every case; write ``cases.csv`` and ``summary.json`` into `out`; return the summary."""
     if not inputs:
@@ -151,7 +157,8 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
         except (OSError, TimeoutError) as exc:
             raise ValidateError(f"{scheduler}: cannot reach the dask scheduler ({exc})") from None
         with client:
-            futures = [client.submit(run_case, c, str(out), sex, build, table, pure=False) for c in cases]
+            futures = [client.submit(run_case, c, str(out), sex, build, table, depths_from_ct, pure=False)
+                       for c in cases]  # fmt: skip
             for fut in dask_completed(futures):
                 done(fut.result())
         how = f"dask scheduler {scheduler}"
@@ -160,12 +167,14 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
         # Fresh interpreters ("spawn"): a forked child would inherit the parent's X/GL connection and VTK or
         # Embree threads, and can hang on them.
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(run_case, c, str(out), sex, build, table) for c in cases]
+            futures = [pool.submit(run_case, c, str(out), sex, build, table, depths_from_ct) for c in cases]
             for fut in as_completed(futures):
                 done(fut.result())
         how = f"{n} worker process(es)"
     summary = {**summarise(rows), "parallel": how, "seconds": round(time.perf_counter() - t0, 2),
-               "parameters": {"table": table, "sex": sex, "build": build, "landmarks_dir": str(landmarks_dir or "")},
+               "parameters": {"table": table, "sex": sex, "build": build, "landmarks_dir": str(landmarks_dir or ""),
+                              "depths_from_ct": depths_from_ct},
+               **({"validation_only": VALIDATION_ONLY} if depths_from_ct else {}),
                "environment": environment()}  # fmt: skip
     with result_set(out, replaces=SUMMARY_FILES) as staged:  # the table and its summary as one set
         atomic_write_bytes(staged / "cases.csv", [_table(rows)])

@@ -83,3 +83,21 @@ def test_runs_on_a_dask_cluster(cases, tmp_path):
 def test_bad_inputs(tmp_path, capsys):
     assert main(["validate", str(tmp_path / "none.mha"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_perfect_depths_over_many_cases_give_both_fits_per_row(cases, tmp_path, capsys):
+    """`validate --depths-from-ct` (validation only): each row is the perfect-depth fit and, beside it, the table's
+    fit with the same landmarks and choices (the decomposition's face figure); the summary and printout say it."""
+    root, lm = cases
+    out = tmp_path / "perfect"
+    assert main(["validate", str(root / "caseA.mha"), "--out", str(out), "--landmarks-dir", str(lm),
+                 "--workers", "1", "--depths-from-ct"]) == 0  # fmt: skip
+    assert "VALIDATION ONLY" in capsys.readouterr().out
+    with (out / "cases.csv").open() as fh:
+        row = next(csv.DictReader(fh))
+    assert row["status"] == "ok", row["error"]
+    # The table's side is caseA's ordinary row above (22.99 %); perfect depths measured 61.4 %.
+    assert float(row["table_within_2_5mm_pct"]) == pytest.approx(22.99, abs=0.3)
+    assert float(row["within_2_5mm_pct"]) > float(row["table_within_2_5mm_pct"]) + 20
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["validation_only"].startswith("VALIDATION ONLY") and summary["parameters"]["depths_from_ct"]
