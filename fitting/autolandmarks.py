@@ -829,9 +829,12 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
     if ok("g", "na", "n"):
         put("n", _deepest(cs, hc("na"), hc("g"), "nasion: deepest point of the midline nasal-root concavity "
                           "between na and g"))  # fmt: skip
-    if ok("a"):
-        found = _maxilla_midline(cs, hc("a"), hc("na")[2] if ok("na") else hc("a")[2] + 25.0,
-                                 hc("sd") if ok("sd") else None)  # fmt: skip
+    only_cranium = skull.faces[(vertex_part[skull.faces] == CRANIUM).all(axis=1)]
+    if ok("a") and len(only_cranium) > 100:
+        # On the cranium's own bone: rays up to the upper ridge must not meet the lower teeth of a closed mouth.
+        mesh = Mesh(skull.vertices, only_cranium)
+        found = _maxilla_midline(_Surface(mesh, frame, RayCaster(mesh)), hc("a"),
+                                 hc("na")[2] if ok("na") else hc("a")[2] + 25.0, hc("sd") if ok("sd") else None)
         for name in ("a", "sd"):
             if ok(name) and found is not None:
                 put(name, found[name])
