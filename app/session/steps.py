@@ -272,6 +272,8 @@ def evaluate(case: Case, *, progress: Progress | None = None, cancel: CancelToke
         with_table = _reconstruct(case, case.skull_context(), landmarks, from_ct=False)
         evaluation.metrics["decomposition"] = decomposition(
             evaluate_surfaces(with_table.mesh, skin, landmarks).metrics, evaluation.metrics)
+        # The landmark rows: the table's depth (the fit beside) against the one measured (this fit's).
+        rows = true_depths(landmarks, normals, {k: v["depth_mm"] for k, v in with_table.depths.items()}, skin)
     comparison = TrueSkinComparison(evaluation, rows, truth, thresholds.as_dict(), skin)
     case.comparison = comparison
     case.mark_made("evaluation")

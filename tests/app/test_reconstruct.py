@@ -172,6 +172,10 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
               if r["perfect_depths"]["within_2_5mm_pct"] > r["table"]["within_2_5mm_pct"]]  # fmt: skip
     assert set(dec["regions"]) - set(better) <= {"forehead"}, dec["regions"]
     assert "Error decomposition" in (out / "report.html").read_text()
+    # The landmark rows set the table's depth (Rhine & Moore F normal: glabella 4.75 mm) against the measured one.
+    rows = {r["id"]: r for r in metrics["landmarks"]}
+    assert rows["g"]["table_mm"] == 4.75 and rows["g"]["measured_mm"] == pytest.approx(record["depths"]["g"]
+                                                                                        ["depth_mm"], abs=0.01)
 
 
 def test_moving_one_landmark_rewarps(sample_fit):
