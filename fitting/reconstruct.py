@@ -365,6 +365,52 @@ def reconstruct(
                           first_skin, hint_base, folds)  # fmt: skip
 
 
+def _rewarp(result: Reconstruction, hb: HintBase, guides: Guides | None, options: ReconstructOptions):
+    """The warp of the pairs of `hb` redone on the full fit's aligned template, then its hints and last warp (the
+    pairs the full fit let go against folds keep their smoothing)."""
+    warp = ThinPlateWarp(hb.source, hb.target, names=hb.pair_names)
+    skin = Mesh(warp(result.aligned_template.vertices), result.aligned_template.faces)
+    return _hints_and_targets(hb, result.aligned_template, guides, options.hints, warp, skin, folds_from=result.folds)
+
+
+#: The depth step (mm) of the uncertainty's finite differences: the fit is linear in the targets but for the
+#: hints' rules, which this is small enough not to switch.
+SD_STEP_MM = 0.5
+
+
+def depth_uncertainty(result: Reconstruction, table, options: ReconstructOptions = ReconstructOptions(),
+                      guides: Guides | None = None) -> tuple[np.ndarray | None, dict[str, Any]]:  # fmt: skip
+    """Per vertex of the fitted head, the standard deviation (mm) of its position along its normal that the
+    table's depth SDs give, the landmarks' depths taken as independent.
+
+    The skin targets move with the depths along their depth directions, and the warp is linear in them, so each
+    landmark's effect is one column: the fit redone (its warp, hints and last warp, as :func:`refit`) with that
+    depth SD_STEP_MM larger, divided by the step. The similarity, the extra landmarks and their partners stay as
+    the full fit made them. Returns ``(sd_mm or None, info)``; None when the table gives no SDs."""
+    hb = result.hint_base
+    if hb is None or result.aligned_template is None:
+        return None, {"available": False, "why": "this reconstruction keeps no warp pairs"}
+    names = [n for n in hb.pair_names if n in result.depths]
+    sds = {n: table.sd(n, allow_fallback=options.allow_fallback) for n in names}
+    used = [n for n in names if sds[n] is not None]
+    if not used:
+        return None, {"available": False, "why": f"the table {table.name!r} gives no SDs"}
+    base = _rewarp(result, hb, guides, options)[4]
+    normals = base.vertex_normals()
+    var = np.zeros(len(base.vertices))
+    for n in used:
+        target = hb.target.copy()
+        target[hb.pair_names.index(n)] += SD_STEP_MM * np.asarray(result.depths[n]["normal"], float)
+        moved = _rewarp(result, dataclasses.replace(hb, target=target), guides, options)[4]
+        along = np.einsum("ij,ij->i", moved.vertices - base.vertices, normals) / SD_STEP_MM
+        var += (along * sds[n][0]) ** 2
+    sd = np.sqrt(var)
+    return sd, {"available": True, "landmarks": len(used), "sd_sources": {n: sds[n][1] for n in used},
+                "median_mm": round(float(np.median(sd)), 3), "max_mm": round(float(sd.max()), 3),
+                "method": "finite differences of the warp, hints and last warp in each landmark's depth (step "
+                          f"{SD_STEP_MM} mm), the table's SDs, depths independent"}  # fmt: skip
+
+
 def _hints_and_targets(hb: HintBase, base: Mesh, guides: Guides | None, hints: HintOptions | None,
                        warp: ThinPlateWarp, skin: Mesh, folds_from: dict[str, Any] | None = None):  # fmt: skip
     """The hints on the pairs of `hb` and the last warp; `warp`/`skin` are the pre-hint warp and its skin (kept
@@ -531,10 +577,7 @@ def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions
         skull_points[landmark] = point
         skull_landmarks = skull_landmarks.with_point(landmark, point)
     hb = HintBase(list(hb.pair_names), hb.source, target, hb.skin_only, hb.skin_only_source, skull_points, hb.frame)
-    warp = ThinPlateWarp(hb.source, hb.target, names=hb.pair_names)
-    skin = Mesh(warp(result.aligned_template.vertices), result.aligned_template.faces)
-    src, dst, names, warp, skin, hint_report, skin_targets, folds = _hints_and_targets(
-        hb, result.aligned_template, guides, options.hints, warp, skin, folds_from=result.folds)
+    src, dst, names, warp, skin, hint_report, skin_targets, folds = _rewarp(result, hb, guides, options)
     what = f"skull landmark {landmark} moved" if landmark is not None else "guides changed"
     note = (f"refitted after: {what} (hints and last warp redone; similarity, extra landmarks, the pairs let go "
             "against folds and the skin-skull figures are those of the last full fit)")  # fmt: skip

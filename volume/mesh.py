@@ -147,6 +147,38 @@ def ply_bytes(
     return [header, vert.tobytes(), face.tobytes()]
 
 
+_PLY_DTYPES = {"uchar": "u1", "uint8": "u1", "char": "i1", "int8": "i1", "short": "<i2", "int16": "<i2",
+               "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+               "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}  # fmt: skip
+
+
+def read_ply_vertex_property(path: str | Path, name: str) -> np.ndarray | None:
+    """One per-vertex property (e.g. ``depth_sd_mm``) of a binary little-endian PLY whose vertices come first
+    with scalar properties (as :func:`write_ply` writes), or None when the file has no such property."""
+    data = Path(path).read_bytes()
+    end = data.find(b"end_header\n")
+    if end < 0:
+        return None
+    lines = data[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in lines:
+        return None
+    fields, count, element = [], 0, None
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"]:
+            if element == "vertex":
+                break
+            element, count = words[1], int(words[2])
+        elif words[:1] == ["property"] and element == "vertex":
+            if words[1] == "list" or words[1] not in _PLY_DTYPES:
+                return None
+            fields.append((words[2], _PLY_DTYPES[words[1]]))
+    if element != "vertex" or name not in dict(fields):
+        return None
+    vert = np.frombuffer(data, dtype=fields, count=count, offset=end + len(b"end_header\n"))
+    return np.asarray(vert[name], dtype=float)
+
+
 def read_ply(path: str | Path) -> Mesh:
     """Read a binary little-endian or ASCII triangle PLY (as written by :func:`write_ply`, MeshLab, VTK)."""
     path = Path(path)

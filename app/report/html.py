@@ -20,7 +20,7 @@ from facerecon.fitting.landmarks import LandmarkSet, read_markups
 from facerecon.render import BONE_RGB, SKIN_RGB, centre_radius, panels, png_bytes, set_view, to_pyvista
 from facerecon.report.pdf import ReportContent, write_pdf
 from facerecon.volume.files import atomic_write_bytes
-from facerecon.volume.mesh import Mesh
+from facerecon.volume.mesh import Mesh, read_ply_vertex_property
 
 TRUTH_RGB = (0.35, 0.55, 0.95)
 RECON_HEX, TRUTH_HEX = "#d9822b", "#2f6fdb"
@@ -44,10 +44,32 @@ def _img(png: bytes, alt: str) -> str:
 
 def render_heat_maps(recon: Mesh, signed: np.ndarray, window_size=(960, 400)) -> bytes:
     """Front, left and oblique views of the reconstruction coloured by signed distance (grey outside the face)."""
+    return _three_views(recon, error_colours(signed), window_size)
+
+
+#: The uncertainty map's colours run from dark (0) through magenta to pale yellow at this SD (mm) and above.
+SD_LIMIT_MM = 4.0
+SD_STOPS = np.array([[27, 12, 65], [182, 54, 121], [252, 253, 191]], float)
+
+
+def sd_colours(sd: np.ndarray, limit: float = SD_LIMIT_MM) -> np.ndarray:
+    """(N, 3) uint8 sequential colours for per-vertex SDs (mm)."""
+    t = np.clip(np.asarray(sd, float) / limit, 0.0, 1.0) * (len(SD_STOPS) - 1)
+    k = np.minimum(t.astype(int), len(SD_STOPS) - 2)
+    w = (t - k)[:, None]
+    return np.rint(SD_STOPS[k] * (1 - w) + SD_STOPS[k + 1] * w).astype(np.uint8)
+
+
+def render_uncertainty_maps(recon: Mesh, sd: np.ndarray, window_size=(960, 400)) -> bytes:
+    """Front, left and oblique views of the reconstruction coloured by the SD of its surface along the normal."""
+    return _three_views(recon, sd_colours(sd), window_size)
+
+
+def _three_views(recon: Mesh, rgb: np.ndarray, window_size) -> bytes:
     views = ("front", "left", "oblique")
     with panels((1, len(views)), window_size) as plotter:
         poly = to_pyvista(recon, normals=False)
-        poly.point_data["rgb"] = error_colours(signed)
+        poly.point_data["rgb"] = rgb
         centre, radius = centre_radius(recon)
         for col, view in enumerate(views):
             plotter.subplot(0, col)
@@ -100,6 +122,21 @@ def colour_bar_svg(limit: float = COLOUR_LIMIT_MM, width: int = 900) -> str:
             f'<rect x="{x0}" y="{y0}" width="{x1 - x0}" height="{h}" fill="url(#ramp)" stroke="#333"/>'
             f'{"".join(ticks)}<text x="{width / 2}" y="{y0 + h + 34}" text-anchor="middle">signed distance (mm), '
             f"clipped at ±{limit:g} mm; grey = outside the face region</text></svg>")
+
+
+def sd_bar_svg(limit: float = SD_LIMIT_MM, width: int = 900) -> str:
+    x0, x1, y0, h = 30, width - 30, 8, 18
+    values = np.linspace(0.0, limit, 9)
+    stops = "".join(f'<stop offset="{v / limit:.3f}" stop-color="{_hex(c)}"/>'
+                    for v, c in zip(values, sd_colours(values, limit), strict=True))  # fmt: skip
+    ticks = "".join(f'<line x1="{x0 + v / limit * (x1 - x0):.1f}" y1="{y0 + h}" x2="{x0 + v / limit * (x1 - x0):.1f}" '
+                    f'y2="{y0 + h + 5}" stroke="#333"/><text x="{x0 + v / limit * (x1 - x0):.1f}" y="{y0 + h + 18}" '
+                    f'text-anchor="middle">{v:g}</text>' for v in np.arange(0.0, limit + 1e-9, 1.0))  # fmt: skip
+    return (f'<svg class="bar" viewBox="0 0 {width} 62" width="{width}" height="62" xmlns="http://www.w3.org/2000/svg" '
+            f'font-size="12" font-family="sans-serif"><defs><linearGradient id="sdramp" x1="0" x2="1" y1="0" y2="0">'
+            f'{stops}</linearGradient></defs><rect x="{x0}" y="{y0}" width="{x1 - x0}" height="{h}" '
+            f'fill="url(#sdramp)" stroke="#333"/>{ticks}<text x="{width / 2}" y="{y0 + h + 34}" text-anchor="middle">'
+            f"SD of the surface along its normal (mm), clipped at {limit:g} mm</text></svg>")
 
 
 def plane_sections(mesh: Mesh, frame: HeadFrame) -> np.ndarray:
@@ -369,6 +406,8 @@ def write_report(folder: Path, *, evaluation: Evaluation, recon: Mesh, truth_ski
         landmarks = read_markups(folder / "skull_landmarks.mrk.json")
     frame = head_frame(landmarks)
     signed = evaluation.recon_signed
+    sd = read_ply_vertex_property(folder / "reconstruction.ply", "depth_sd_mm")
+    unc = record.get("uncertainty") or {}
     t = metrics.get("truth_to_reconstruction", {})
     parts = ReportContent(
         title=f"facerecon evaluation — {folder.name}"
@@ -384,6 +423,12 @@ round (every true-skin face point to the reconstruction), signed the same way, s
 the reconstruction misses.""",
         limits=_e(limits_text(metrics)),
         heat=render_heat_maps(recon, signed),
+        uncertainty=None if sd is None else render_uncertainty_maps(recon, sd),
+        uncertainty_bar=sd_bar_svg(),
+        uncertainty_note=_e(f"From the table's depth SDs at {unc.get('landmarks')} landmarks: {unc.get('method', '')}; "
+                            f"median {unc.get('median_mm')} mm, max {unc.get('max_mm')} mm over the head. Where it is "
+                            "large the table says little about this face.")
+        if sd is not None else _e(unc.get("why", "no uncertainty map in this reconstruction")),
         bar=colour_bar_svg(),
         superimposition="Skin colour: reconstruction (50 % opaque); blue: true skin from the CT (35 % opaque); "
         "ivory: skull.",
@@ -431,6 +476,11 @@ the skull landmarks. All distances in mm.</p>
 <h2>Heat map of the signed distance</h2>
 {_img(p.heat, "reconstruction coloured by signed distance: front, left, oblique")}
 {p.bar}
+
+<h2>Uncertainty from the tissue-depth table</h2>
+{_img(p.uncertainty, "reconstruction coloured by the SD of its surface: front, left, oblique") + p.uncertainty_bar
+ if p.uncertainty else ""}
+<p class="note">{p.uncertainty_note}</p>
 
 <h2>Superimposition</h2>
 {_img(p.sup, "translucent reconstruction over the true skin, skull inside: front and left")}

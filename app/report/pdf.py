@@ -57,6 +57,9 @@ class ReportContent:
     regions_note: str
     landmarks: str
     provenance: str
+    uncertainty: bytes | None = None  # the SD map (front, left, oblique), when the table gives SDs
+    uncertainty_bar: str = ""
+    uncertainty_note: str = ""
 
 
 def write_pdf(path: str | Path, content: ReportContent, *, timeout_s: float = 120.0) -> Path:
@@ -114,6 +117,9 @@ the skull landmarks. All distances in mm.</p>
 <h2>What limits this result</h2><p>{c.limits}</p>
 <h2>Heat map of the signed distance</h2>
 {png("heat.png", c.heat, PAGE_WIDTH_PX)}<br>{svg("bar.png", c.bar, PAGE_WIDTH_PX)}
+<h2>Uncertainty from the tissue-depth table</h2>
+{png("uncertainty.png", c.uncertainty, PAGE_WIDTH_PX) + "<br>" + svg("sdbar.png", c.uncertainty_bar, PAGE_WIDTH_PX)
+ if c.uncertainty else ""}<p class="note">{c.uncertainty_note}</p>
 <h2 style="page-break-before:always">Superimposition</h2>
 {png("superimposition.png", c.sup, PAGE_WIDTH_PX)}<p class="note">{c.superimposition}</p>
 <table width="100%" cellspacing="0" cellpadding="0"><tr>

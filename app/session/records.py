@@ -18,6 +18,7 @@ import numpy as np
 from facerecon.fitting.autolandmarks import Detection
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
+from facerecon.fitting.reconstruct import depth_uncertainty
 from facerecon.fitting.tables import VALIDATION_ONLY
 from facerecon.resources import resource_path
 from facerecon.volume.files import atomic_write_bytes
@@ -300,12 +301,20 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     t = case.table_choice
     comments = mesh_comments(case, "reconstruct") + [f"template {template.info.get('version')}",
                                                      f"table {table.name} {t.sex} {t.build}"]  # fmt: skip
-    write_ply(result.mesh, out / "reconstruction.ply", comments=comments,
-              vertex_scalars={"region": template.region.astype(np.float32)})  # fmt: skip
+    scalars = {"region": template.region.astype(np.float32)}
+    if case.fit_choice.depths_from_ct:
+        sd, uncertainty = None, {"available": False, "why": "perfect depths: measured on this CT, not a table's"}
+    else:
+        sd, uncertainty = depth_uncertainty(result, table, case.reconstruct_options(), case.guides)
+    if sd is not None:
+        scalars["depth_sd_mm"] = sd.astype(np.float32)
+    write_ply(result.mesh, out / "reconstruction.ply", comments=comments, vertex_scalars=scalars)
     write_obj(result.mesh, template.uv, template.face_uv, out / "reconstruction.obj", comments)
     prov = reconstruction_provenance(case)
     files: dict[str, str] = {
-        "reconstruction.ply": "fitted head, template vertex order, LPS mm, per-vertex region code",
+        "reconstruction.ply": "fitted head, template vertex order, LPS mm, per-vertex region code"
+        + ("; depth_sd_mm: the SD of the surface along its normal from the table's depth SDs" if sd is not None
+           else ""),
         "reconstruction.obj": "the same with the template's texture coordinates",
         "skull_landmarks.mrk.json": "skull landmarks (3D Slicer markups, LPS)",
     }
@@ -318,7 +327,7 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     write_markups(result.skin_targets, out / "skin_targets.mrk.json", name="skin targets", provenance=prov)
     files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
     files.update(pictures or {})
-    record = sealed(reconstruction_record(case, files, timings or {}), out)
+    record = sealed({**reconstruction_record(case, files, timings or {}), "uncertainty": uncertainty}, out)
     write_json(out / "reconstruction.json", record)
     return record
 

@@ -178,6 +178,52 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
                                                                                         ["depth_mm"], abs=0.01)
 
 
+def test_the_uncertainty_map_matches_a_monte_carlo_run_of_the_same_fit(sample_fit, tmp_path):
+    """The tables' SDs carried to the surface: per vertex, the SD along the normal that the depth SDs give
+    (finite differences of the fit, which is linear in the targets) against the SD of 150 fits whose depths were
+    drawn from N(depth, SD) independently. Tolerance: with 150 samples an SD is known to ~6 % per vertex, so
+    their median ratio within 5 % and a correlation above 0.98 (measured 0.99 and 0.997 with 200 samples)."""
+    import dataclasses
+
+    from facerecon.fitting.reconstruct import _rewarp, depth_uncertainty
+
+    f = sample_fit
+    table, opt = load_table("ttable2023"), ReconstructOptions()
+    r = reconstruct(f["ctx"], f["landmarks"], f["template"], table, opt, f["guides"])
+    sd, info = depth_uncertainty(r, table, opt, f["guides"])
+    assert info["available"] and info["landmarks"] == 38 and sd.shape == (len(r.mesh.vertices),)
+    hb = r.hint_base
+    base = _rewarp(r, hb, f["guides"], opt)[4]
+    normals = base.vertex_normals()
+    rng = np.random.default_rng(7)
+    along = []
+    for _ in range(150):
+        target = hb.target.copy()
+        for n in info["sd_sources"]:
+            target[hb.pair_names.index(n)] += rng.normal(0.0, table.sd(n)[0]) * np.asarray(r.depths[n]["normal"])
+        moved = _rewarp(r, dataclasses.replace(hb, target=target), f["guides"], opt)[4]
+        along.append(np.einsum("ij,ij->i", moved.vertices - base.vertices, normals))
+    mc = np.std(np.array(along), axis=0)
+    face = sd > 0.5
+    assert abs(np.median(mc[face] / sd[face]) - 1.0) < 0.05
+    assert np.corrcoef(mc, sd)[0, 1] > 0.98
+    # Rhine & Moore gives no SDs: no map, and the record says why; the T-Table's goes into reconstruction.ply.
+    assert depth_uncertainty(r, load_table("rhine1984"), opt, f["guides"])[0] is None
+    out = tmp_path / "tt"
+    assert main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--table", "ttable2023",
+                 "--landmarks", str(SAMPLE / "skull_landmarks.mrk.json"), "--guides", str(SAMPLE / "guides.json"),
+                 "--no-preview"]) == 0  # fmt: skip
+    assert b"property float depth_sd_mm" in (out / "reconstruction.ply").read_bytes()[:2000]
+    assert json.loads((out / "reconstruction.json").read_text())["uncertainty"]["available"] is True
+    from facerecon.volume.mesh import read_ply_vertex_property
+
+    written = read_ply_vertex_property(out / "reconstruction.ply", "depth_sd_mm")
+    assert written.shape == sd.shape and written.max() > 2.0  # the gonion's SD is 6 mm
+    assert main(["evaluate", str(out)]) == 0  # the report draws it
+    assert "Uncertainty from the tissue-depth table" in (out / "report.html").read_text()
+    assert "From the table&#x27;s depth SDs at 38 landmarks" in (out / "report.html").read_text()
+
+
 def test_moving_one_landmark_rewarps(sample_fit):
     f = sample_fit
     result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
