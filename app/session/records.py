@@ -299,8 +299,9 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     out.mkdir(parents=True, exist_ok=True)
     result, template, table = case.reconstruction, case.template, case.table
     t = case.table_choice
-    comments = mesh_comments(case, "reconstruct") + [f"template {template.info.get('version')}",
-                                                     f"table {table.name} {t.sex} {t.build}"]  # fmt: skip
+    depths = (f"depths measured on this CT ({VALIDATION_ONLY})" if case.fit_choice.depths_from_ct else
+              f"table {table.name} " + ("(one depth per landmark)" if table.single_column else f"{t.sex} {t.build}"))
+    comments = mesh_comments(case, "reconstruct") + [f"template {template.info.get('version')}", depths]
     scalars = {"region": template.region.astype(np.float32)}
     if case.fit_choice.depths_from_ct:
         sd, uncertainty = None, {"available": False, "why": "perfect depths: measured on this CT, not a table's"}
