@@ -147,41 +147,21 @@ def ply_bytes(
     return [header, vert.tobytes(), face.tobytes()]
 
 
-_PLY_DTYPES = {"uchar": "u1", "uint8": "u1", "char": "i1", "int8": "i1", "short": "<i2", "int16": "<i2",
-               "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
-               "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}  # fmt: skip
+def read_ply(path: str | Path) -> Mesh:
+    """Read a binary little-endian or ASCII triangle PLY (as written by :func:`write_ply`, MeshLab, VTK)."""
+    columns, faces = _read_ply(Path(path))
+    return Mesh(np.stack([columns[c] for c in "xyz"], axis=1).astype(np.float64), faces)
 
 
 def read_ply_vertex_property(path: str | Path, name: str) -> np.ndarray | None:
-    """One per-vertex property (e.g. ``depth_sd_mm``) of a binary little-endian PLY whose vertices come first
-    with scalar properties (as :func:`write_ply` writes), or None when the file has no such property."""
-    data = Path(path).read_bytes()
-    end = data.find(b"end_header\n")
-    if end < 0:
-        return None
-    lines = data[:end].decode("ascii", "replace").splitlines()
-    if "format binary_little_endian 1.0" not in lines:
-        return None
-    fields, count, element = [], 0, None
-    for line in lines:
-        words = line.split()
-        if words[:1] == ["element"]:
-            if element == "vertex":
-                break
-            element, count = words[1], int(words[2])
-        elif words[:1] == ["property"] and element == "vertex":
-            if words[1] == "list" or words[1] not in _PLY_DTYPES:
-                return None
-            fields.append((words[2], _PLY_DTYPES[words[1]]))
-    if element != "vertex" or name not in dict(fields):
-        return None
-    vert = np.frombuffer(data, dtype=fields, count=count, offset=end + len(b"end_header\n"))
-    return np.asarray(vert[name], dtype=float)
+    """One per-vertex property of a PLY (e.g. ``depth_sd_mm``, as :func:`write_ply` writes it), or None when the
+    file has no such property."""
+    columns, _ = _read_ply(Path(path))
+    return None if name not in columns else np.asarray(columns[name], dtype=float)
 
 
-def read_ply(path: str | Path) -> Mesh:
-    """Read a binary little-endian or ASCII triangle PLY (as written by :func:`write_ply`, MeshLab, VTK)."""
-    path = Path(path)
+def _read_ply(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The vertex properties (name -> column) and the triangles of a PLY."""
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -213,9 +193,8 @@ def read_ply(path: str | Path) -> Mesh:
                 block = rows[pos : pos + count]
                 pos += count
                 if name == "vertex":
-                    names = [p[-1] for p in props]
                     arr = np.array([r.split() for r in block], dtype=float)
-                    vertices = arr[:, [names.index(c) for c in "xyz"]]
+                    vertices = {p[-1]: arr[:, k] for k, p in enumerate(props)}
                 elif name == "face":
                     faces = np.array([r.split()[1:4] for r in block], dtype=np.int64)
         else:
@@ -233,10 +212,12 @@ def read_ply(path: str | Path) -> Mesh:
                     dt = np.dtype([(p[-1], "<" + _PLY_TYPES[p[0]]) for p in props])
                     arr = np.frombuffer(data, dtype=dt, count=count, offset=offset)
                     if name == "vertex":
-                        vertices = np.stack([arr[c] for c in "xyz"], axis=1).astype(np.float64)
+                        vertices = {p[-1]: arr[p[-1]] for p in props}
                 offset += dt.itemsize * count
     except (ValueError, KeyError, IndexError) as exc:
         raise VolumeError(path, f"truncated or malformed PLY ({exc})") from None
     if vertices is None or faces is None:
         raise VolumeError(path, "PLY has no vertex or face element")
-    return Mesh(vertices, faces)
+    if not all(c in vertices for c in "xyz"):
+        raise VolumeError(path, "truncated or malformed PLY ('x', 'y' or 'z' missing)")
+    return vertices, faces
