@@ -692,14 +692,6 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
                      orientation, frame, info)  # fmt: skip
 
 
-def _nearest_part(skull: Mesh, reg: Registration, near_mm: float = 15.0) -> np.ndarray:
-    """Per CT skull vertex: the part (CRANIUM, MANDIBLE) of the nearest registered reference sample, -1 where
-    none lies within `near_mm`."""
-    d, i = cKDTree(reg.moved).query(skull.vertices, distance_upper_bound=near_mm)
-    ok = np.isfinite(d)
-    return np.where(ok, reg.parts[np.where(ok, i, 0)], -1)
-
-
 def _snap(closest: ClosestPoint, p: np.ndarray, part: int, vertex_part: np.ndarray,
           vertices: np.ndarray) -> tuple[np.ndarray, float]:  # fmt: skip
     """The closest point of the CT skull to a carried landmark `p` of `part`, and how far it is; on the part's
@@ -723,7 +715,9 @@ def _part_of_vertices(skull: Mesh, reg: Registration, near_mm: float = 15.0) -> 
     throughout (the mandible of an open mouth is a piece of its own, and its vertices where the registration is a
     few mm off would otherwise go to the cranium or to neither; a closed mouth joins it to the cranium through the
     teeth, and then the vertices keep their own labels)."""
-    part = _nearest_part(skull, reg, near_mm)
+    d, i = cKDTree(reg.moved).query(skull.vertices, distance_upper_bound=near_mm)
+    ok = np.isfinite(d)
+    part = np.where(ok, reg.parts[np.where(ok, i, 0)], -1)
     if len(skull.faces):
         piece = np.full(len(skull.vertices), -1)
         piece[skull.faces.ravel()] = np.repeat(skull.face_regions(), 3)
@@ -829,12 +823,11 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
     if ok("g", "na", "n"):
         put("n", _deepest(cs, hc("na"), hc("g"), "nasion: deepest point of the midline nasal-root concavity "
                           "between na and g"))  # fmt: skip
-    only_cranium = skull.faces[(vertex_part[skull.faces] == CRANIUM).all(axis=1)]
-    if ok("a") and len(only_cranium) > 100:
-        # On the cranium's own bone: rays up to the upper ridge must not meet the lower teeth of a closed mouth.
-        mesh = Mesh(skull.vertices, only_cranium)
-        found = _maxilla_midline(_Surface(mesh, frame, RayCaster(mesh)), hc("a"),
-                                 hc("na")[2] if ok("na") else hc("a")[2] + 25.0, hc("sd") if ok("sd") else None)
+    # On the cranium's own bone: rays up to the upper ridge must not meet the lower teeth of a closed mouth.
+    cranium = _part_surface(skull, vertex_part, CRANIUM, frame) if ok("a") else None
+    if cranium is not None:
+        found = _maxilla_midline(cranium, hc("a"), hc("na")[2] if ok("na") else hc("a")[2] + 25.0,
+                                 hc("sd") if ok("sd") else None)  # fmt: skip
         for name in ("a", "sd"):
             if ok(name) and found is not None:
                 put(name, found[name])
@@ -879,11 +872,8 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
                 put(f"go_{side}", _gonion(cs, vertex_part == MANDIBLE, s, ear, hc("me")))
     if ok("po_L", "po_R", "pog") and any(ok(f"sbm2_{side}") for side, _ in sides):
         # The arch in the mandible's own midsagittal plane, upright in the Frankfort frame.
-        upright = _frame(ms.frame.left, cs.frame.anterior, ms.frame.origin)
-        only_jaw = skull.faces[(vertex_part[skull.faces] == MANDIBLE).all(axis=1)]
-        if len(only_jaw) > 100:
-            mesh = Mesh(skull.vertices, only_jaw)
-            js = _Surface(mesh, upright, RayCaster(mesh))
+        js = _part_surface(skull, vertex_part, MANDIBLE, _frame(ms.frame.left, cs.frame.anterior, ms.frame.origin))
+        if js is not None:
             ear_j = 0.5 * (js.frame.coords(pos["po_L"][None])[0] + js.frame.coords(pos["po_R"][None])[0])
             found = _lower_molar_stations(js, ms.frame, ear_j, js.frame.coords(pos["pog"][None])[0])
             for side, _ in sides:
@@ -891,7 +881,17 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
                     put(f"sbm2_{side}", found[side])
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+def _part_surface(skull: Mesh, vertex_part: np.ndarray, part: int, frame: HeadFrame) -> _Surface | None:
+    """The triangles of one part's own bone (all three corners labelled `part`) as a surface to cast rays on, or
+    None when the part has (almost) none."""
+    faces = skull.faces[(vertex_part[skull.faces] == part).all(axis=1)]
+    if len(faces) <= 100:
+        return None
+    mesh = Mesh(skull.vertices, faces)
+    return _Surface(mesh, frame, RayCaster(mesh))
+
+
+def mask_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """(start, stop) index pairs of the True runs of a 1-D mask."""
     edges = np.diff(np.r_[0, mask.astype(int), 0])
     return list(zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True))
@@ -923,7 +923,7 @@ def _maxilla_midline(surf: _Surface, a_h: np.ndarray, na_z: float, sd_h: np.ndar
     step = 0.25
     prof = surf.front_profile(a_h[2] - 30.0, na_z - 3.0, a_h[1] + 40.0, step=step)
     front = np.isfinite(prof[:, 1]) & (prof[:, 1] > a_h[1] - MAXILLA_DEPTH_MM)
-    runs = [r for r in _runs(front) if r[1] - r[0] >= 12]
+    runs = [r for r in mask_runs(front) if r[1] - r[0] >= 12]
     if not runs:
         return None
     m0, m1 = max(runs, key=lambda r: prof[r[0]:r[1], 1].max())  # the run holding the spine: the most anterior
@@ -968,7 +968,7 @@ def _rhinion(surf: _Surface, na_h: np.ndarray):
     prof = surf.front_profile(na_h[2] - 15.0, na_h[2] + 15.0, na_h[1] + 40.0, step=step)
     front = np.isfinite(prof[:, 1]) & (prof[:, 1] > na_h[1] - 2 * MAXILLA_DEPTH_MM)
     top = len(prof)
-    runs = [r for r in _runs(front) if r[1] == top]  # reaching the window's top: the nasal bones and the frontal
+    runs = [r for r in mask_runs(front) if r[1] == top]  # reaching the window's top: the nasal bones and the frontal
     why = ("rhinion: the lower end of the nasal bones, the lowest midline ray that still meets them before the "
            "profile drops into the piriform aperture")
     if not runs or runs[0][0] == 0:

@@ -46,7 +46,7 @@ from scipy import ndimage
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
-from facerecon.fitting.autolandmarks import LOWER_CROWN_WIDTHS_MM, gonial_angle, lowest_stretch
+from facerecon.fitting.autolandmarks import LOWER_CROWN_WIDTHS_MM, gonial_angle, lowest_stretch, mask_runs
 from facerecon.fitting.landmarks import LandmarkSet, skull_landmark_ids, write_markups
 from facerecon.fitting.register import symmetry_plane
 from facerecon.volume.files import atomic_write_bytes
@@ -427,11 +427,7 @@ class Placer:
         hit, t = self.scene.cast(frame.world(starts), frame.R[1], length=200)
         return zs, frame.local(hit)
 
-    @staticmethod
-    def runs(mask: np.ndarray) -> list[tuple[int, int]]:
-        """(start, stop) index pairs of the True runs of a 1-D mask."""
-        edges = np.diff(np.r_[0, mask.astype(int), 0])
-        return list(zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True))
+    runs = staticmethod(mask_runs)
 
     def place_cranial_midline(self) -> None:
         F = self.frame
