@@ -761,6 +761,11 @@ What was changed:
 - stored the jawOpen, mouthSmile_L/R and eyeBlink_L/R shapes as per-vertex displacements;
 - added region labels (face, lips, eyebrows, nose, scalp, neck, eyelids, ears) and 47 named skin landmarks placed
   by the geometric rules listed in `template.json` (see also `docs/template/README.md`).
+
+`ict_identity.npz` and `face_model.json` (the face prior) are the model's 100 PCA identity modes
+(`identityNNN.obj - neutral`, from `../shared/data/ict-face-model/ict_face_model_light.npz`, same licence) on the
+template's vertices, in LPS mm, stored as float16; built by `scripts/build_face_model.py` (source SHA-256 in
+`face_model.json`).
 """
 
 
