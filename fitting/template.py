@@ -116,6 +116,21 @@ class Template:
         return out
 
 
+def require_files(paths, what: str, script: str, error: type[Exception]) -> None:
+    """Raise `error` naming the first of `paths` that is not a file, and the script that builds it."""
+    for p in paths:
+        if not Path(p).is_file():
+            raise error(f"{what} file {p} is missing; build it with {script}")
+
+
+def lps_document(path: Path, error: type[Exception]) -> dict:
+    """A resource's JSON description, which must say its coordinates are LPS millimetres."""
+    info = json.loads(Path(path).read_text(encoding="utf-8"))
+    if info.get("frame") != "LPS" or info.get("units") != "mm":
+        raise error(f"{path}: frame/units must be LPS/mm, got {info.get('frame')}/{info.get('units')}")
+    return info
+
+
 def load_template(*, folder: str | Path | None = None) -> Template:
     """Load the head template shipped in ``facerecon.resources`` (or from `folder`, e.g. a fresh build).
 
@@ -145,12 +160,8 @@ def load_template(*, folder: str | Path | None = None) -> Template:
         folder = Path(folder)
         npz_path, json_path, mrk_path = (folder / n for n in ("ict_head_skin.npz", "template.json",
                                                               "skin_landmarks.mrk.json"))  # fmt: skip
-        for p in (npz_path, json_path, mrk_path):
-            if not p.is_file():
-                raise FileNotFoundError(f"template file {p} is missing; build it with scripts/build_template.py")
-    info = json.loads(json_path.read_text(encoding="utf-8"))
-    if info.get("frame") != "LPS" or info.get("units") != "mm":
-        raise TemplateError(f"{json_path}: frame/units must be LPS/mm, got {info.get('frame')}/{info.get('units')}")
+        require_files((npz_path, json_path, mrk_path), "template", "scripts/build_template.py", FileNotFoundError)
+    info = lps_document(json_path, TemplateError)
     with np.load(npz_path, allow_pickle=False) as npz:
         missing = [k for k in _ARRAYS if k not in npz.files]
         if missing:
