@@ -20,6 +20,7 @@ from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 
 from .extra import extra_skull_points, partner_rays, skin_partners
+from .face_model import FACE_MODELS, fit_face_model, moved_points, shipped_face_model
 from .frame import HeadFrame, head_frame
 from .geometry import ClosestPoint, RayCaster, smoothed_normals
 from .hints import Guides, HintOptions, apply_hints
@@ -29,6 +30,9 @@ from .template import Template
 from .warp import ThinPlateWarp, fit_similarity
 
 HINTED_SKIN_ONLY = ("al_L", "al_R", "prn", "ch_L", "ch_R")
+#: How far inside the skull surface bone-valued CT still counts as its bone (the mandible and the vault are
+#: under 15 mm thick, so no point inside them lies farther from their surface).
+BONE_REACH_MM = 15.0
 
 
 class ReconstructionError(FaceReconError, ValueError):
@@ -72,6 +76,8 @@ class ReconstructOptions:
     extra_landmarks: bool = True
     hints: HintOptions | None = HintOptions()
     clearance_mm: float = 1.0
+    #: The statistical face prior fitted before the warp (:mod:`.face_model`): "ict" or "none".
+    face_model: str = "none"
 
 
 @dataclass
@@ -97,6 +103,8 @@ class Reconstruction:
     hint_base: HintBase | None = None
     # Triangles the interpolating warp turned over, and how the fit was kept smooth (:func:`unfold`).
     folds: dict[str, Any] = field(default_factory=dict)
+    # The face prior's fit (:func:`.face_model.fit_face_model`): weights, noise, leave-one-out figures.
+    face_model: dict[str, Any] = field(default_factory=lambda: {"model": "none"})
 
 
 @dataclass
@@ -144,8 +152,11 @@ def skin_skull_check(
         ijk = ctx.volume.lps_to_index(skin.vertices)
         hu = ndimage.map_coordinates(ctx.volume.hu, ijk[:, ::-1].T, order=1, mode="constant",
                                      cval=float(ctx.volume.hu.min()))  # fmt: skip
-        signed = np.where(hu >= ctx.bone_level, -np.abs(signed), np.abs(signed))
-        method = f"CT value at the vertex >= bone level {ctx.bone_level:.0f}"
+        # Bone-valued CT farther than BONE_REACH_MM from the skull surface is not this skull's bone: a dense skin
+        # rind (the frozen sample's is above the bone level), bone the isolation left out, metal.
+        bone = (hu >= ctx.bone_level) & (np.abs(signed) <= BONE_REACH_MM)
+        signed = np.where(bone, -np.abs(signed), np.abs(signed))
+        method = f"CT value at the vertex >= bone level {ctx.bone_level:.0f} within {BONE_REACH_MM:g} mm of the skull"
     area = skin.vertex_areas()
     considered = np.abs(signed) < reach_mm
     if region is not None and region_names:
@@ -223,6 +234,8 @@ def check_options(options: ReconstructOptions) -> None:
     r = options.normal_radius_mm
     if not (isinstance(r, int | float) and np.isfinite(r) and 0 < r <= 50):
         raise ReconstructionError(f"`normal_radius_mm` must be a number of mm in (0, 50], got {r!r}")
+    if options.face_model not in FACE_MODELS:
+        raise ReconstructionError(f"`face_model` must be one of {', '.join(FACE_MODELS)}; got {options.face_model!r}")
     for name, v in options.direction_overrides.items():
         a = np.asarray(v, float)
         if a.shape != (3,) or not np.all(np.isfinite(a)) or not np.any(a):
@@ -288,15 +301,38 @@ def reconstruct(
     q = s + d[:, None] * normals
     timings["targets"] = time.perf_counter() - t0
 
-    # Template skin landmarks, similarity-aligned to the targets, then the first warp.
+    # Template skin landmarks, similarity-aligned to the targets (with the face prior: the template morphed by
+    # its identity modes through the targets first), then the first warp.
     t = time.perf_counter()
     tl = template.landmarks
-    p = np.array([tl[i] for i in ids])
-    sim = fit_similarity(p, q)
-    base = Mesh(sim(template.mesh.vertices), template.mesh.faces)
-    p = sim(p)
     skin_only = [i for i in skin_only_ids() if i in tl]
-    p_skin_only = sim(np.array([tl[i] for i in skin_only]))
+    p, p_skin_only = np.array([tl[i] for i in ids]), np.array([tl[i] for i in skin_only])
+    sim = fit_similarity(p, q)
+    # The extra skull points (paper §4.2) depend on the skull alone; with the prior their depth rays (over the
+    # cranium, along the mandible) hold the head's shape where the named landmarks are few.
+    frame = head_frame(landmarks.subset(ids))
+    pts, arc_notes, n_e, q_e = None, [], np.zeros((0, 3)), np.zeros((0, 3))
+    if options.extra_landmarks:
+        pts, arc_notes = extra_skull_points(ctx.caster, dict(zip(ids, s, strict=True)),
+                                            dict(zip(ids, d, strict=True)), frame, ctx.skull)  # fmt: skip
+        if len(pts.names):
+            n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
+            q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
+    face_info: dict[str, Any] = {"model": "none"}
+    vertices = template.mesh.vertices
+    if options.face_model == "ict":
+        model = shipped_face_model(len(vertices))
+        ray_names = ids + (list(pts.names) if len(q_e) else [])
+        ray_skull = np.vstack([s, pts.points_lps]) if len(q_e) else s
+        face = fit_face_model(model, template.mesh, ray_skull, np.vstack([normals, n_e]), np.vstack([q, q_e]), sim,
+                              names=ray_names, groups=["landmarks"] * len(ids) + ["extra"] * len(q_e))  # fmt: skip
+        sim, shape = face.similarity, model.shape(face.weights)
+        p, p_skin_only = (moved_points(template.mesh, pts, shape) for pts in (p, p_skin_only))
+        vertices = vertices + shape
+        face_info = {**face.info, "weights": face.weights.round(4).tolist()}
+    timings["face_model"] = time.perf_counter() - t
+    base = Mesh(sim(vertices), template.mesh.faces)
+    p, p_skin_only = sim(p), sim(p_skin_only)
     warp = ThinPlateWarp(p, q, names=ids)
     skin = Mesh(warp(base.vertices), base.faces)
     timings["warp_landmarks"] = time.perf_counter() - t
@@ -306,18 +342,13 @@ def reconstruct(
 
     # Automatic extra landmarks (paper §4.2).
     t = time.perf_counter()
-    frame = head_frame(landmarks.subset(ids))
     extra_info: dict[str, Any] = {"count": 0, "points": []}
     rays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     first_skin = skin
     src, dst, pair_names = p, q, list(ids)
-    if options.extra_landmarks:
-        pts, arc_notes = extra_skull_points(ctx.caster, dict(zip(ids, s, strict=True)),
-                                            dict(zip(ids, d, strict=True)), frame, ctx.skull)  # fmt: skip
+    if pts is not None:
         notes += arc_notes
         if len(pts.names):
-            n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
-            q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
             p_e, ok = skin_partners(skin, base, pts.points_lps, n_e, q_e)
             rays = {"skull": (pts.ray_origins, pts.ray_directions), "skin": partner_rays(pts.points_lps, n_e)}
             # Keep partners that are usable and not on top of an existing source landmark.
@@ -362,7 +393,7 @@ def reconstruct(
                                 "superior": frame.superior.round(5).tolist()}  # fmt: skip
     return Reconstruction(skin, landmarks.subset(ids), skin_targets, depths, extra_info, hint_report, stages, notes,
                           {k: round(v, 4) for k, v in timings.items()}, list(pair_names), src, dst, base, rays,
-                          first_skin, hint_base, folds)  # fmt: skip
+                          first_skin, hint_base, folds, face_info)  # fmt: skip
 
 
 def _rewarp(result: Reconstruction, hb: HintBase, guides: Guides | None, options: ReconstructOptions):
@@ -385,8 +416,10 @@ def depth_uncertainty(result: Reconstruction, table, options: ReconstructOptions
 
     The skin targets move with the depths along their depth directions, and the warp is linear in them, so each
     landmark's effect is one column: the fit redone (its warp, hints and last warp, as :func:`refit`) with that
-    depth SD_STEP_MM larger, divided by the step. The similarity, the extra landmarks and their partners stay as
-    the full fit made them. Returns ``(sd_mm or None, info)``; None when the table gives no SDs."""
+    depth SD_STEP_MM larger, divided by the step. The similarity, the face model's weights, the extra landmarks
+    and their partners stay as the full fit made them (the weights move little for one target: the evidence's
+    noise of several mm lets each gap pull them only a fraction of its size). Returns ``(sd_mm or None, info)``;
+    None when the table gives no SDs."""
     hb = result.hint_base
     if hb is None or result.aligned_template is None:
         return None, {"available": False, "why": "this reconstruction keeps no warp pairs"}
@@ -549,8 +582,8 @@ def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions
     """The reconstruction after one skull landmark moved to `skull_point_lps`, or after the `guides` changed,
     in tens of milliseconds: the moved landmark gets its skin target again (its table depth along the skull normal
     at the new point, or its overridden direction), then the hints and the last warp are redone. The similarity
-    alignment, the extra landmarks and their skin partners are those of the full fit (they change little for one
-    landmark); a full :func:`reconstruct` redoes them.
+    alignment, the face model's weights, the extra landmarks and their skin partners are those of the full fit
+    (they change little for one landmark); a full :func:`reconstruct` redoes them.
 
     Raises
     ------
@@ -579,8 +612,8 @@ def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions
     hb = HintBase(list(hb.pair_names), hb.source, target, hb.skin_only, hb.skin_only_source, skull_points, hb.frame)
     src, dst, names, warp, skin, hint_report, skin_targets, folds = _rewarp(result, hb, guides, options)
     what = f"skull landmark {landmark} moved" if landmark is not None else "guides changed"
-    note = (f"refitted after: {what} (hints and last warp redone; similarity, extra landmarks, the pairs let go "
-            "against folds and the skin-skull figures are those of the last full fit)")  # fmt: skip
+    note = (f"refitted after: {what} (hints and last warp redone; similarity, face model weights, extra landmarks, "
+            "the pairs let go against folds and the skin-skull figures are those of the last full fit)")  # fmt: skip
     return dataclasses.replace(result, mesh=skin, skull_landmarks=skull_landmarks, skin_targets=skin_targets,
                                depths=depths, hints=hint_report, notes=[*result.notes, note], pair_names=names,
                                pairs_source=src, pairs_target=dst, hint_base=hb, folds=folds)  # fmt: skip

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from facerecon import __version__
+from facerecon.fitting.face_model import FACE_MODELS
 from facerecon.fitting.tables import SHIPPED
 from facerecon.session import DEMO_EXCLUDE, FaceReconError
 from facerecon.volume.files import readable
@@ -105,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="VALIDATION ONLY: measure each landmark's depth on this CT's own skin along the fit's "
                          "direction and fit with those (perfect depths: what the method reaches when the table is "
                          "right; never for casework)")
+    rc.add_argument("--face-model", choices=FACE_MODELS, default="none",
+                    help="statistical face prior fitted before the warp: none (the template's own shape; the "
+                         "default) or ict (the template's 100 identity modes, regularised by the evidence)")
     rc.add_argument("--no-extra", action="store_true", help="no automatic extra landmarks (paper section 4.2)")
     rc.add_argument("--no-hints", action="store_true", help="ignore the guides (paper section 4.3)")
     rc.add_argument("--nose-tip", choices=("krogman", "rynn2010"), default="krogman", help="nose tip rule")
@@ -127,6 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     va.add_argument("--table", default="rhine1984", choices=tuple(SHIPPED), help="shipped tissue-depth table")
     va.add_argument("--depths-from-ct", action="store_true", help="VALIDATION ONLY: perfect depths (see reconstruct); "
                     "each row also gives the table's fit (table_within_2_5mm_pct)")
+    va.add_argument("--face-model", choices=FACE_MODELS, default="none", help="face prior (see reconstruct)")
     va.add_argument("--sex", choices=("F", "M"), default="F")
     va.add_argument("--build", choices=("slender", "normal", "obese"), default="normal")
     va.add_argument("--workers", type=_positive_int, help="worker processes (default: one per core)")
@@ -244,7 +249,8 @@ def _reconstruct_case(args: argparse.Namespace):
                         allow_fallback=not args.no_fallback)  # fmt: skip
     fit = FitChoice(hints=None if args.no_hints else HintOptions(nose_tip=args.nose_tip, mouth=args.mouth),
                     extra_landmarks=not args.no_extra, normal_radius_mm=args.normal_radius,
-                    direction_overrides=tuple(args.direction), depths_from_ct=args.depths_from_ct)  # fmt: skip
+                    direction_overrides=tuple(args.direction), depths_from_ct=args.depths_from_ct,
+                    face_model=args.face_model)  # fmt: skip
     return Case.open(args.input, extract=ExtractChoice(series_uid=args.series), table=table, fit=fit)
 
 
@@ -329,7 +335,8 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from facerecon.cli.validate import run_validate
 
     summary = _run("validate", run_validate, args.inputs, args.out, landmarks_dir=args.landmarks_dir, sex=args.sex,
-                   build=args.build, table=args.table, depths_from_ct=args.depths_from_ct, workers=args.workers,
+                   build=args.build, table=args.table, depths_from_ct=args.depths_from_ct, face_model=args.face_model,
+                   workers=args.workers,
                    scheduler=args.scheduler)  # fmt: skip
     if summary.get("validation_only"):
         say(f"*** {summary['validation_only']} ***")

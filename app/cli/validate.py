@@ -68,7 +68,7 @@ def discover_cases(inputs: list[Path], landmarks_dir: Path | None) -> list[Case]
 
 
 def run_case(case: Case, out_dir: str, sex: str, build: str, table: str = "rhine1984",
-             depths_from_ct: bool = False) -> dict[str, Any]:  # fmt: skip
+             depths_from_ct: bool = False, face_model: str = "none") -> dict[str, Any]:  # fmt: skip
     """Reconstruct and evaluate one case into ``out_dir/<case>`` (one session case: the CT is read and segmented
     once); a row for the table (errors included). With `depths_from_ct` (validation only) the fit uses the depths
     measured on the case's own skin and the row also gives the table's fit beside it (`table_within_2_5mm_pct`)."""
@@ -82,7 +82,7 @@ def run_case(case: Case, out_dir: str, sex: str, build: str, table: str = "rhine
     folder = Path(out_dir) / case.name
     try:
         session = SessionCase.open(case.input, table=TableChoice(table=table, sex=sex, build=build),
-                                   fit=FitChoice(depths_from_ct=depths_from_ct))  # fmt: skip
+                                   fit=FitChoice(depths_from_ct=depths_from_ct, face_model=face_model))  # fmt: skip
         record = jobs.reconstruct(session, folder, landmarks_file=case.landmarks, guides_file=case.guides,
                                   preview=False)  # fmt: skip
         source = record["landmarks_file"]
@@ -128,6 +128,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = None, sex: str = "F",
                  build: str = "normal", table: str = "rhine1984", depths_from_ct: bool = False,
+                 face_model: str = "none",
                  workers: int | None = None, scheduler: str | None = None,
                  progress=None) -> dict[str, Any]:  # fmt: skip
     """Run every case; write ``cases.csv`` and ``summary.json`` into `out`; return the summary."""
@@ -157,7 +158,8 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
         except (OSError, TimeoutError) as exc:
             raise ValidateError(f"{scheduler}: cannot reach the dask scheduler ({exc})") from None
         with client:
-            futures = [client.submit(run_case, c, str(out), sex, build, table, depths_from_ct, pure=False)
+            futures = [client.submit(run_case, c, str(out), sex, build, table, depths_from_ct, face_model,
+                                     pure=False)
                        for c in cases]  # fmt: skip
             for fut in dask_completed(futures):
                 done(fut.result())
@@ -167,13 +169,13 @@ def run_validate(inputs: list[Path], out: Path, *, landmarks_dir: Path | None = 
         # Fresh interpreters ("spawn"): a forked child would inherit the parent's X/GL connection and VTK or
         # Embree threads, and can hang on them.
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(run_case, c, str(out), sex, build, table, depths_from_ct) for c in cases]
+            futures = [pool.submit(run_case, c, str(out), sex, build, table, depths_from_ct, face_model) for c in cases]
             for fut in as_completed(futures):
                 done(fut.result())
         how = f"{n} worker process(es)"
     summary = {**summarise(rows), "parallel": how, "seconds": round(time.perf_counter() - t0, 2),
                "parameters": {"table": table, "sex": sex, "build": build, "landmarks_dir": str(landmarks_dir or ""),
-                              "depths_from_ct": depths_from_ct},
+                              "depths_from_ct": depths_from_ct, "face_model": face_model},
                **({"validation_only": VALIDATION_ONLY} if depths_from_ct else {}),
                "environment": environment()}  # fmt: skip
     with result_set(out, replaces=SUMMARY_FILES) as staged:  # the table and its summary as one set

@@ -122,12 +122,14 @@ class FitChoice:
     direction_overrides: tuple[tuple[str, tuple[float, float, float]], ...] = ()
     #: Validation only: the depths measured on the case's own skin along the fit's directions (perfect depths).
     depths_from_ct: bool = False
+    #: The statistical face prior fitted before the warp: "ict" (the template's identity modes) or "none".
+    face_model: str = "none"
 
     def __post_init__(self) -> None:
         pairs = dict(self.direction_overrides).items()
         object.__setattr__(self, "direction_overrides", tuple((str(k), tuple(float(c) for c in v)) for k, v in pairs))
         # Refused when chosen, before any CT is read.
-        check_options(ReconstructOptions(normal_radius_mm=self.normal_radius_mm,
+        check_options(ReconstructOptions(normal_radius_mm=self.normal_radius_mm, face_model=self.face_model,
                                          direction_overrides=dict(self.direction_overrides)))
 
 
@@ -329,7 +331,8 @@ class Case:
         t, f = self.table_choice, self.fit_choice
         return ReconstructOptions(sex=t.sex, build=t.build, exclude=t.exclude, allow_fallback=t.allow_fallback,
                                   normal_radius_mm=f.normal_radius_mm, extra_landmarks=f.extra_landmarks,
-                                  hints=f.hints, direction_overrides=dict(f.direction_overrides))  # fmt: skip
+                                  hints=f.hints, direction_overrides=dict(f.direction_overrides),
+                                  face_model=f.face_model)  # fmt: skip
 
     @property
     def table(self) -> DepthTable:

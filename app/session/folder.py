@@ -164,7 +164,7 @@ def case_document(case: Case, hashes: dict[str, str]) -> dict[str, Any]:
         "fit": {"hints": None if f.hints is None else f.hints.__dict__, "extra_landmarks": f.extra_landmarks,
                 "normal_radius_mm": f.normal_radius_mm, "direction_overrides": [[k, list(v)] for k, v in
                                                                                 f.direction_overrides],
-                "depths_from_ct": f.depths_from_ct},  # fmt: skip
+                "depths_from_ct": f.depths_from_ct, "face_model": f.face_model},  # fmt: skip
         "template": {"version": case.template.info.get("version"), "source": case.template.info.get("source")},
         "landmarks": {n: {"status": lm.status, "point_lps": lm.point_lps, "confidence": lm.confidence,
                           "reason": lm.reason} for n, lm in case.landmarks.items()},  # fmt: skip
@@ -267,7 +267,7 @@ def _case_from(doc: dict[str, Any], folder: Path) -> Case:
         table=TableChoice(t["table"], t["sex"], t["build"], t["csv"], tuple(t["exclude"]), t["allow_fallback"]),
         fit=FitChoice(None if f["hints"] is None else HintOptions(**f["hints"]), f["extra_landmarks"],
                       f["normal_radius_mm"], tuple((k, tuple(v)) for k, v in f["direction_overrides"]),
-                      bool(f.get("depths_from_ct", False))),
+                      bool(f.get("depths_from_ct", False)), f.get("face_model", "none")),
     )
     case.input_record = inp
     if doc.get("field_of_view"):
@@ -432,7 +432,7 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
                     fit=FitChoice(None if p.get("hints") is None else HintOptions(**p["hints"]),
                                   p.get("extra_landmarks", True), p.get("normal_radius_mm", 5.0),
                                   tuple((k, tuple(v)) for k, v in p.get("direction_overrides", {}).items()),
-                                  bool(p.get("depths_from_ct", False))))  # fmt: skip
+                                  bool(p.get("depths_from_ct", False)), p.get("face_model", "none")))  # fmt: skip
         mesh = read_ply(folder / "reconstruction.ply")
         landmarks = read_markups(folder / "skull_landmarks.mrk.json")
         depths = record.get("depths", {})

@@ -267,7 +267,7 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
             "sex": t.sex, "build": t.build, "exclude": list(t.exclude), "allow_fallback": t.allow_fallback,
             "normal_radius_mm": f.normal_radius_mm, "extra_landmarks": f.extra_landmarks,
             "direction_overrides": {k: list(v) for k, v in f.direction_overrides},
-            "depths_from_ct": f.depths_from_ct,
+            "depths_from_ct": f.depths_from_ct, "face_model": f.face_model,
             "hints": None if f.hints is None else f.hints.__dict__, "series_uid": case.extract_choice.series_uid,
             "thresholds": case.surfaces.thresholds.as_dict(), "skull_triangles": case.surfaces.skull.n_triangles,
             # Unrounded, so that `evaluate` on this folder extracts the very skin this fit saw (a level 0.005 HU
@@ -284,6 +284,7 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
         "skin_targets": result.skin_targets.as_dict(),
         "skin_skull": result.stages,
         "folds": result.folds,
+        "face_model": result.face_model,
         "versus_true_skin": case.versus_true_skin,
         "notes": result.notes,
         "outputs": outputs,

@@ -12,7 +12,7 @@ import pytest
 from facerecon.cli import main
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
-from facerecon.fitting.reconstruct import ReconstructOptions, SkullContext, reconstruct, rewarp
+from facerecon.fitting.reconstruct import ReconstructionError, ReconstructOptions, SkullContext, reconstruct, rewarp
 from facerecon.fitting.tables import load_table
 from facerecon.fitting.template import load_template
 from facerecon.resources import resource_path
@@ -43,7 +43,7 @@ def cli_run(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("recon")
     rc = main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--sex", "F",
                "--landmarks", str(SAMPLE / "skull_landmarks.mrk.json"),
-               "--guides", str(SAMPLE / "guides.json")])  # fmt: skip
+               "--guides", str(SAMPLE / "guides.json"), "--face-model", "ict"])  # fmt: skip
     assert rc == 0
     return out, json.loads((out / "reconstruction.json").read_text())
 
@@ -64,6 +64,32 @@ def test_outputs_and_record(cli_run):
     assert record["extra_landmarks"]["count"] >= 10
     # en, ex and mp have no Rhine value: their explicit fallbacks are reported
     assert any(n.startswith("en_L: fallback") for n in record["notes"])
+    # The face prior (`--face-model ict`) records its weights, its noise per group of targets and how that was
+    # chosen.
+    fm = record["face_model"]
+    assert record["parameters"]["face_model"] == "ict" and fm["model"] == "ict" and len(fm["weights"]) == 100
+    assert fm["regularisation"].startswith("noise SD per group of targets by maximum evidence")
+    assert set(fm["sigma_mm"]) == {"landmarks", "extra"} and min(fm["sigma_mm"].values()) > 0
+    assert fm["model_version"] == "ict-identity-1.0" and len(fm["model_source_sha256"]) == 64
+
+
+def test_the_face_prior_reshapes_the_head_between_the_landmarks_and_can_be_switched_off(sample_fit):
+    """`--face-model none` (the default) is the template's own shape bent by the warp; `ict` morphs it by the
+    identity modes first: the face between the landmarks differs, and neither folds."""
+    f = sample_fit
+    assert ReconstructOptions().face_model == "none"
+    fits = {m: reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(face_model=m),
+                           f["guides"]) for m in ("none", "ict")}  # fmt: skip
+    assert fits["none"].face_model == {"model": "none"}
+    prior = fits["ict"].face_model
+    assert np.linalg.norm(prior["weights"]) > 0.5 and prior["converged"]
+    moved = np.linalg.norm(fits["ict"].mesh.vertices - fits["none"].mesh.vertices, axis=1)
+    face = f["template"].region_mask("face", "nose", "lips")
+    # Millimetres apart between the landmarks (measured: median 1.1, max 9 mm on the face).
+    assert np.median(moved[face]) > 0.3 and moved[face].max() > 3.0, (np.median(moved[face]), moved[face].max())
+    assert all(r.folds["triangles"] == 0 for r in fits.values())
+    with pytest.raises(ReconstructionError, match="`face_model` must be one of ict, none"):
+        reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(face_model="bfm"))
 
 
 def test_markups_outputs_validate(cli_run, shared_data):
@@ -90,9 +116,13 @@ def test_reconstruction_lies_on_the_targets(sample_fit):
     assert warped.vertices.shape == f["template"].mesh.vertices.shape
 
 
-def test_extra_landmarks_clear_the_bone(sample_fit):
+@pytest.mark.parametrize("face_model", ["none", "ict"])
+def test_extra_landmarks_clear_the_bone(sample_fit, face_model):
+    """With either face prior: the prior's morph must not push the scalp into the vault where no named landmark
+    holds it (the arcs' depth rays go into its fit)."""
     f = sample_fit
-    result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
+    result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(face_model=face_model),
+                         f["guides"])  # fmt: skip
     stage = {s["stage"]: s for s in result.stages}
     assert all(s["inside_test"].startswith("CT value") for s in result.stages)
     before, extra, final = stage["landmarks"], stage["extra_landmarks"], stage["hints"]
@@ -142,7 +172,7 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
     out = tmp_path / "perfect"
     assert main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--depths-from-ct",
                  "--landmarks", str(SAMPLE / "skull_landmarks.mrk.json"), "--guides", str(SAMPLE / "guides.json"),
-                 "--no-preview"]) == 0  # fmt: skip
+                 "--no-preview", "--face-model", "ict"]) == 0  # fmt: skip
     assert VALIDATION_ONLY in capsys.readouterr().out
     record = json.loads((out / "reconstruction.json").read_text())
     assert record["validation_only"] == VALIDATION_ONLY and record["parameters"]["depths_from_ct"] is True
@@ -152,14 +182,16 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
     d, _, _ = ClosestPoint(sample_fit["surfaces"].skin).query(np.array([record["skin_targets"][n] for n in names]))
     assert d.max() < 0.05, dict(zip(names, d.round(3), strict=True))
     # The table's depths on this obese cadaver are far too thin; its own depths bring the face to the skin.
-    assert record["versus_true_skin"]["within_2_5mm_pct"] > 50  # measured 63.5 % (table F normal: ~20 %)
+    # Measured 60.4 % with the face prior (63.5 % without; the table F normal: ~25 %).
+    assert record["versus_true_skin"]["within_2_5mm_pct"] > 50
     assert main(["evaluate", str(out)]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["validation_only"] == VALIDATION_ONLY
     assert "VALIDATION ONLY" in (out / "report.html").read_text()
     # The decomposition's table side is the ordinary fit with the same landmarks, guides and choices (the
-    # `cli_run` folder: Rhine & Moore F normal), evaluated the same way; perfect depths beat it on the face
-    # (measured 23.1 % -> 61.4 %) and in every region but the forehead, where the table is already right.
+    # `cli_run` folder: Rhine & Moore F normal, the face prior), evaluated the same way; perfect depths beat it on
+    # the face (measured 26.4 % -> 52.9 % with the prior; 23.1 -> 61.4 % without) and in every region but the
+    # forehead, where the table is already right.
     table_folder, _ = cli_run
     if not (table_folder / "metrics.json").is_file():
         assert main(["evaluate", str(table_folder)]) == 0
@@ -167,7 +199,7 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
     dec = metrics["decomposition"]
     assert dec["face"]["table"]["within_2_5mm_pct"] == pytest.approx(plain["within_2_5mm_pct"], abs=0.05)
     assert dec["face"]["perfect_depths"]["within_2_5mm_pct"] == metrics["within_2_5mm_pct"]
-    assert dec["face"]["table_share_of_mean_abs_mm"] > 3.0  # measured 4.1 mm of the 7.4 mm mean |d|
+    assert dec["face"]["table_share_of_mean_abs_mm"] > 2.0  # measured 3.1 mm with the prior (4.1 without)
     better = [n for n, r in dec["regions"].items()
               if r["perfect_depths"]["within_2_5mm_pct"] > r["table"]["within_2_5mm_pct"]]  # fmt: skip
     assert set(dec["regions"]) - set(better) <= {"forehead"}, dec["regions"]
