@@ -4,6 +4,7 @@ signals; it calls only :mod:`facerecon.session` and :mod:`facerecon.jobs`, the s
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import traceback
@@ -280,6 +281,11 @@ class CaseController(QObject):
 
     def set_table(self, choice: TableChoice) -> None:
         self.case.set_table_choice(choice)
+        self.fit()
+
+    def set_face_model(self, face_model: str) -> None:
+        """The face prior fitted before the warp ("ict" or "none"); fits again."""
+        self.case.set_fit_choice(dataclasses.replace(self.case.fit_choice, face_model=face_model))
         self.fit()
 
     def fit(self) -> None:

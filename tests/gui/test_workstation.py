@@ -479,3 +479,24 @@ def test_a_pooled_table_greys_out_sex_and_build(window, qtbot):
         assert ctl.wait(120)
     assert panel.sex.isEnabled() and panel.build.isEnabled()
     assert ctl.case.reconstruction.depths["g"]["source"].startswith("rhine1984 g")
+
+
+def test_the_face_model_combo_refits_with_and_without_the_prior(window, qtbot):
+    """Choosing the ICT identity modes in the fitting panel refits with the face prior (the record has the 100
+    weights, the panel the evidence's noise); back to "none" (the default) it is the template's own shape again."""
+    panel, ctl = window.modules["fitting"], window.ctl
+    assert ctl.case.reconstruction.face_model == {"model": "none"} and panel.face_model.currentData() == "none"
+    without = ctl.case.reconstruction.mesh.vertices.copy()
+    try:
+        panel.face_model.setCurrentIndex(panel.face_model.findData("ict"))
+        assert ctl.wait(120)
+        assert ctl.case.fit_choice.face_model == "ict"
+        assert len(ctl.case.reconstruction.face_model["weights"]) == 100
+        assert "face model: noise landmarks" in panel.info.text()
+        # The prior moves the face between the landmarks by millimetres (the sample: ~1 mm median, up to ~9 mm).
+        assert np.abs(ctl.case.reconstruction.mesh.vertices - without).max() > 1.0
+    finally:
+        panel.face_model.setCurrentIndex(panel.face_model.findData("none"))
+        assert ctl.wait(120)
+    assert ctl.case.reconstruction.face_model == {"model": "none"} and "face model" not in panel.info.text()
+    np.testing.assert_allclose(ctl.case.reconstruction.mesh.vertices, without, atol=1e-9)

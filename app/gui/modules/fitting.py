@@ -25,6 +25,7 @@ from facerecon.session.case import TableChoice
 from . import Module
 
 CUSTOM = "your own CSV…"
+FACE_MODEL_LABELS = {"ict": "ICT identity modes", "none": "none (the template's shape)"}
 
 
 class FittingModule(Module):
@@ -42,9 +43,15 @@ class FittingModule(Module):
         self.sex.addItems(["F", "M"])
         self.build = QComboBox()
         self.build.addItems(["slender", "normal", "obese"])
+        self.face_model = QComboBox()
+        for key, label in FACE_MODEL_LABELS.items():
+            self.face_model.addItem(label, key)
+        self.face_model.setToolTip("a statistical face prior (the template's 100 identity modes, regularised by "
+                                   "the evidence) fitted to the depth markers before the warp, or none")
         form.addRow("table", self.table)
         form.addRow("sex", self.sex)
         form.addRow("build", self.build)
+        form.addRow("face model", self.face_model)
         layout.addLayout(form)
         layout.addWidget(QLabel("leave out (tissue depths that mean little here):"))
         self.exclude = QListWidget()
@@ -66,6 +73,7 @@ class FittingModule(Module):
         self.show_choice()
         for combo in (self.table, self.sex, self.build):
             combo.currentTextChanged.connect(self.apply)
+        self.face_model.currentIndexChanged.connect(self.apply_face_model)
         self.exclude.itemChanged.connect(self.apply)
         self.ctl.caseOpened.connect(self.show_choice)
         self.ctl.reconstructionChanged.connect(self.show_fit)
@@ -77,6 +85,7 @@ class FittingModule(Module):
         self.table.setCurrentText(CUSTOM if t.csv is not None else t.table)
         self.sex.setCurrentText(t.sex)
         self.build.setCurrentText(t.build)
+        self.face_model.setCurrentIndex(max(0, self.face_model.findData(self.ctl.case.fit_choice.face_model)))
         self._csv = t.csv
         for i in range(self.exclude.count()):
             item = self.exclude.item(i)
@@ -116,6 +125,10 @@ class FittingModule(Module):
         self.window.guarded(self.ctl.set_table, self.choice())
         self.show_pooled()
 
+    def apply_face_model(self, *_) -> None:
+        if not self._loading:
+            self.window.guarded(self.ctl.set_face_model, self.face_model.currentData())
+
     def show_fit(self) -> None:
         case = self.ctl.case
         r, v = case.reconstruction, case.versus_true_skin
@@ -125,6 +138,9 @@ class FittingModule(Module):
         refit = self.ctl.last_step_s.get("refit")
         self.info.setText(
             f"{len(r.skull_landmarks)} landmarks + {r.extra.get('count', 0)} extra; "
+            + ("face model: noise " + ", ".join(f"{k} {v} mm" for k, v in r.face_model["sigma_mm"].items())
+               + f", |w| {r.face_model['weights_norm']}; "
+               if r.face_model.get("model") != "none" else "")
             + (f"versus the true skin: {v['within_2_5mm_pct']} % of the face within 2.5 mm, mean |d| "
                f"{v['mean_abs_mm']} mm" if v else "")
             + (f"<br>last refit {1000 * refit:.0f} ms" if refit else "")
