@@ -421,7 +421,9 @@ def bench_face_between_landmarks(heads: list[tuple[str, Any, str]]) -> tuple[dic
     """The face between the landmarks on the development heads (`heads`: label, a case with its automatic
     landmarks placed, its build): % of the true outer face within 2.5 mm (true skin -> reconstruction, the
     stricter direction) and the median distance, with the tables' depths (Rhine & Moore normal and the head's
-    build, the 2023 T-Table) and with perfect depths (measured on the same CT), and the folds left."""
+    build, the 2023 T-Table) and with perfect depths (measured on the same CT), each with and without the face
+    prior, and the folds left."""
+    from facerecon.fitting.face_model import FACE_MODELS
     from facerecon.session import TableChoice, steps
 
     seconds, info = {}, {}
@@ -434,15 +436,20 @@ def bench_face_between_landmarks(heads: list[tuple[str, Any, str]]) -> tuple[dic
         fit0 = case.fit_choice
         t = time.perf_counter()
         for name, table, from_ct in variants:
-            if name in rows:
-                continue
-            case.set_table_choice(table)
-            case.set_fit_choice(dataclasses.replace(fit0, depths_from_ct=from_ct))
-            r = steps.fit(case)
-            m = steps.evaluate(case).evaluation.metrics
-            tr = m["truth_to_reconstruction"]
-            rows[name] = {"truth_within_2_5mm_pct": tr["within_2_5mm_pct"], "truth_median_mm": tr["median_abs_mm"],
-                          "within_2_5mm_pct": m["within_2_5mm_pct"], "folds_left": r.folds.get("triangles")}
+            for face_model in FACE_MODELS:
+                row = f"{name}, face model {face_model}"
+                if row in rows:
+                    continue
+                case.set_table_choice(table)
+                case.set_fit_choice(dataclasses.replace(fit0, depths_from_ct=from_ct, face_model=face_model))
+                r = steps.fit(case)
+                m = steps.evaluate(case).evaluation.metrics
+                tr = m["truth_to_reconstruction"]
+                rows[row] = {"truth_within_2_5mm_pct": tr["within_2_5mm_pct"], "truth_median_mm": tr["median_abs_mm"],
+                             "within_2_5mm_pct": m["within_2_5mm_pct"], "folds_left": r.folds.get("triangles"),
+                             **({"face_model_sigma_mm": r.face_model["sigma_mm"],
+                                 "face_model_leave_one_out_rms_mm": r.face_model["leave_one_out_rms_mm"]}
+                                if face_model != "none" else {})}  # fmt: skip
         case.set_fit_choice(fit0)
         seconds[f"face_between_landmarks.{label}"] = time.perf_counter() - t
         info[label] = {"build": build, "sex": "F", "landmarks": "automatic", "rows": rows}
@@ -671,8 +678,8 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
                       f"{e['median_mm']} mm, max {e['max_mm']} mm ({verdict}worst {_worst(e)})")  # fmt: skip
     for label, f in face.items():
         rows = f["rows"]
-        perfect = rows["perfect depths"]["truth_within_2_5mm_pct"]
-        best = max((r["truth_within_2_5mm_pct"], n) for n, r in rows.items() if n != "perfect depths")
+        perfect = max(r["truth_within_2_5mm_pct"] for n, r in rows.items() if n.startswith("perfect depths"))
+        best = max((r["truth_within_2_5mm_pct"], n) for n, r in rows.items() if not n.startswith("perfect depths"))
         print(f"face between the landmarks, {label} ({f['build']} build, automatic landmarks; true skin -> "
               "reconstruction): " + "; ".join(f"{n} {r['truth_within_2_5mm_pct']} % (median {r['truth_median_mm']} "
                                               f"mm, folds {r['folds_left']})" for n, r in rows.items()))
