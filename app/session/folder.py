@@ -130,6 +130,7 @@ def case_files(case: Case) -> dict[str, tuple[bytes, str]]:
             "skull_landmarks": _points(r.skull_landmarks), "skin_targets": _points(r.skin_targets),
             "depths": r.depths, "extra_landmarks": r.extra, "hints": r.hints, "skin_skull": r.stages,
             "notes": r.notes, "timings_s": r.timings, "versus_true_skin": case.versus_true_skin, "folds": r.folds,
+            "face_model": r.face_model,
         })  # fmt: skip
     c = case.comparison
     if c is not None:
@@ -363,7 +364,7 @@ def _reconstruction(folder: Path) -> tuple[Reconstruction, dict | None]:
         _landmark_set(rec["skin_targets"], st["skin_target_points"]), rec["depths"], rec["extra_landmarks"],
         rec["hints"], rec["skin_skull"], rec["notes"], rec["timings_s"], [str(x) for x in st["pair_names"]],
         st["pairs_source"], st["pairs_target"], Mesh(st["aligned_template"], mesh.faces), {}, None, hb,
-        rec.get("folds", {}),
+        rec.get("folds", {}), rec.get("face_model", {"model": "none"}),
     )
     return result, rec.get("versus_true_skin")
 

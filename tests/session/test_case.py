@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -249,3 +250,20 @@ def test_a_cancel_during_the_skull_registration_stops_within_a_second_and_writes
     assert not (tmp_path / "lm").exists() or not any((tmp_path / "lm").iterdir())
     assert case.detection is None and all(lm.status == "pending" for lm in case.landmarks.values())
     assert case.surfaces is None
+
+
+def test_the_face_model_choice_and_its_fit_survive_the_case_folder(fitted, tmp_path):
+    """A case fitted with the face prior reopens with the prior chosen and its record (weights, noise), so the
+    workstation shows the same fit without refitting."""
+    default = fitted.fit_choice
+    try:
+        fitted.set_fit_choice(dataclasses.replace(default, face_model="ict"))
+        steps.fit(fitted)
+        save_case(fitted, tmp_path / "case")
+        loaded = load_case(tmp_path / "case")
+        assert loaded.fit_choice.face_model == "ict" and "reconstruction" not in loaded.stale()
+        assert loaded.reconstruction.face_model == fitted.reconstruction.face_model
+        assert len(loaded.reconstruction.face_model["weights"]) == 100
+    finally:
+        fitted.set_fit_choice(default)
+        steps.fit(fitted)
