@@ -765,7 +765,9 @@ What was changed:
 `ict_identity.npz` and `face_model.json` (the face prior) are the model's 100 PCA identity modes
 (`identityNNN.obj - neutral`, from `../shared/data/ict-face-model/ict_face_model_light.npz`, same licence) on the
 template's vertices, in LPS mm, stored as float16; built by `scripts/build_face_model.py` (source SHA-256 in
-`face_model.json`).
+`face_model.json`). `ict_expressions.npz` and `expressions.json` are the model's 55 expression blendshapes that
+move the skin (`NAME.obj - neutral`; the pupils' dilation left out) on the same vertices, with upstream's FACS
+table (`facs.csv`), built by the same script.
 """
 
 

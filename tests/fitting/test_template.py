@@ -54,9 +54,10 @@ def test_resources_ship_license_and_credit():
     assert "USC Institute for Creative Technologies" in (folder / "LICENSE").read_text()
     credit = (folder / "CREDIT.md").read_text()
     assert "MIT" in credit and "2020" in credit and "changed" in credit
-    # The template itself is 0.7 MB; the face prior's 100 identity modes (float16, compressed) 5.8 MB.
+    # The template itself is 0.7 MB; the face prior's 100 identity modes 5.8 MB and the 55 expression shapes
+    # 1.7 MB (float16, compressed).
     size = sum(p.stat().st_size for p in folder.iterdir())
-    assert size < 7.5e6, f"resources/template is {size / 1e6:.1f} MB; keep it under 7.5 MB"
+    assert size < 9e6, f"resources/template is {size / 1e6:.1f} MB; keep it under 9 MB"
 
 
 def test_mesh_is_triangles_with_no_unused_vertices(template):
