@@ -387,13 +387,35 @@ def reconstruct(
 
     timings["total"] = time.perf_counter() - t0
     extra_info["pairs_total"] = len(pair_names)
-    extra_info["similarity"] = {"scale": round(sim.scale, 5), "rotation": sim.rotation.round(6).tolist(),
-                                "translation_mm": sim.translation.round(3).tolist()}  # fmt: skip
+    # Unrounded: the expressions carry shapes by this scale and rotation (:func:`fitted_map`).
+    extra_info["similarity"] = {"scale": float(sim.scale), "rotation": sim.rotation.tolist(),
+                                "translation_mm": sim.translation.tolist()}  # fmt: skip
     extra_info["head_frame"] = {"left": frame.left.round(5).tolist(), "anterior": frame.anterior.round(5).tolist(),
                                 "superior": frame.superior.round(5).tolist()}  # fmt: skip
     return Reconstruction(skin, landmarks.subset(ids), skin_targets, depths, extra_info, hint_report, stages, notes,
                           {k: round(v, 4) for k, v in timings.items()}, list(pair_names), src, dst, base, rays,
                           first_skin, hint_base, folds, face_info)  # fmt: skip
+
+
+def fitted_map(result: Reconstruction) -> tuple[ThinPlateWarp, np.ndarray]:
+    """The fit's map from the template to the head, made again: its last warp (from the aligned template; the
+    final pairs with the smoothing the fit let some of them go with) and the similarity's linear part (scale
+    times rotation, template frame -> CT).
+
+    Raises
+    ------
+    ReconstructionError
+        `result` keeps no warp pairs, or they do not make its head again (to 0.01 mm).
+    """
+    if result.aligned_template is None or not len(result.pairs_source):
+        raise ReconstructionError("this reconstruction keeps no warp pairs")
+    warp = ThinPlateWarp(result.pairs_source, result.pairs_target, names=result.pair_names,
+                         smoothing=_reused_smoothing(result.folds, result.pair_names))  # fmt: skip
+    off = float(np.abs(warp(result.aligned_template.vertices) - result.mesh.vertices).max())
+    if off > 0.01:
+        raise ReconstructionError(f"the warp pairs do not make this head again ({off:.3g} mm off)")
+    sim = result.extra["similarity"]
+    return warp, float(sim["scale"]) * np.asarray(sim["rotation"], float)
 
 
 def _rewarp(result: Reconstruction, hb: HintBase, guides: Guides | None, options: ReconstructOptions):

@@ -102,6 +102,19 @@ class ThinPlateWarp:
         if not np.isfinite(residual) or (exact and residual > 1e-6 * max(1.0, float(np.abs(self.target).max()))):
             raise WarpError(f"the RBF system is ill-conditioned (residual {residual:.2e} mm at the landmarks)")
 
+    def jacobian(self, points: np.ndarray, *, chunk: int = 5000) -> np.ndarray:
+        """The warp's derivative at (M, 3) `points`: (M, 3, 3), ``J[m, a, b] = d f_a / d p_b`` =
+        sum_i c_ia (p - p_i)_b / |p - p_i| + R_ab (the kernel |r| has no derivative at a landmark itself; there
+        the term is taken as 0)."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        out = np.empty((len(points), 3, 3))
+        for a in range(0, len(points), chunk):
+            d = (points[a : a + chunk] - self.centre)[:, None, :] - self._src[None]  # (m, N, 3)
+            r = np.linalg.norm(d, axis=2, keepdims=True)
+            u = np.divide(d, r, out=np.zeros_like(d), where=r > 1e-12)
+            out[a : a + chunk] = np.einsum("mnb,na->mab", u, self.weights) + self.linear
+        return out
+
     def __call__(self, points: np.ndarray, *, chunk: int = 20000) -> np.ndarray:
         """Warp (M, 3) points (mm)."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
