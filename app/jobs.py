@@ -14,6 +14,7 @@ from typing import Any
 
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
+from facerecon.fitting.template import load_template
 from facerecon.report.html import Report, write_report
 from facerecon.session import records, steps
 from facerecon.session.case import Case
@@ -21,6 +22,7 @@ from facerecon.session.folder import case_from_extract_folder, case_from_reconst
 from facerecon.session.provenance import sha256_file
 from facerecon.volume.errors import OutputError
 from facerecon.volume.files import check_writable_folder, result_set
+from facerecon.volume.mesh import read_ply
 from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 
 PREVIEW = {"preview.png": "front and left renders: skull inside translucent skin"}
@@ -126,10 +128,11 @@ def render_landmark_picture(case: Case, path: Path, software: str, provenance: d
 
 
 def reconstruct(case: Case, out: Path, *, landmarks_file: Path | None = None, guides_file: Path | None = None,
-                preview: bool = True, progress: Progress | None = None,
-                cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
+                preview: bool = True, expressions: dict[str, dict[str, float]] | None = None,
+                progress: Progress | None = None, cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
     """`facerecon reconstruct`: the case's landmarks from `landmarks_file` or placed automatically, the guides
-    from `guides_file` or measured with them; the fit; its files, pictures and ``reconstruction.json``."""
+    from `guides_file` or measured with them; the fit; its files, pictures and ``reconstruction.json``; the head
+    with each of `expressions` (name -> shape weights, :meth:`Expressions.shape_weights`) beside it."""
     check_writable_folder(out)
     mon = monitor(progress, cancel)
     t0 = time.perf_counter()
@@ -154,11 +157,12 @@ def reconstruct(case: Case, out: Path, *, landmarks_file: Path | None = None, gu
                    versus_true_skin=fit_t["versus_true_skin"])
     mon(0.9, "writing")
     with result_set(out, replaces=records.replaced_by("reconstruction.json", out)) as staged:
-        return _write_reconstruction(case, staged, landmarks_file is None, preview, t0, timings)
+        return _write_reconstruction(case, staged, landmarks_file is None, preview, t0, timings, expressions)
 
 
 def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool, t0: float,
-                          timings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+                          timings: dict[str, Any],
+                          expressions: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:  # fmt: skip
     pictures: dict[str, str] = {}
     if preview:
         t = time.perf_counter()
@@ -176,7 +180,24 @@ def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool,
         pictures.update(RECON_PREVIEW)
         timings["preview"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
-    return records.write_reconstruction(case, out, pictures=pictures, timings=timings)
+    return records.write_reconstruction(case, out, pictures=pictures, timings=timings, expressions=expressions)
+
+
+def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, dict[str, Any]]:
+    """`facerecon pose`: the head of a `reconstruct` folder with each of `expressions` (name -> shape weights),
+    carried by the fit's own map (``warp_state.npz``) without refitting; ``reconstruction_NAME.ply`` and
+    ``expressions.json`` written into the folder. Returns the entries written."""
+    _, record = case_from_reconstruction_folder(folder)
+    mesh = read_ply(folder / "reconstruction.ply")
+    warp, linear, aligned = records.read_warp_state(folder)
+    template = load_template()
+    comments = [f"facerecon pose of {record['input']['path']}", f"input sha256 {record['input']['sha256']}",
+                f"reconstruction.ply sha256 {sha256_file(folder / 'reconstruction.ply')}",
+                f"template {template.info.get('version')}"]  # fmt: skip
+    files = {f"reconstruction_{n}.ply" for n in expressions} | {records.EXPRESSIONS_RECORD}
+    with result_set(folder, replaces=files, reads=(records.EXPRESSIONS_RECORD,)) as staged:
+        return records.write_expressions(mesh, warp, linear, aligned, expressions, staged, comments,
+                                         template.region, None, template)  # fmt: skip
 
 
 def open_reconstruction(folder: Path, *, truth: Path | None = None) -> tuple[Case, dict[str, Any]]:

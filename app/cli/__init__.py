@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from facerecon import __version__
+from facerecon.fitting.expressions import PRESETS
 from facerecon.fitting.face_model import FACE_MODELS
 from facerecon.fitting.tables import SHIPPED
 from facerecon.session import DEMO_EXCLUDE, FaceReconError
@@ -118,6 +119,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="depth direction of one landmark in LPS instead of the skull normal (repeatable)")
     rc.add_argument("--series", metavar="UID", help="DICOM SeriesInstanceUID to use")
     rc.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    _expression_arguments(rc)
+
+    po = sub.add_parser("pose", help="the head of a reconstruction folder with expressions, without refitting")
+    po.add_argument("folder", type=Path, help="a reconstruction folder (written by facerecon reconstruct)")
+    _expression_arguments(po)
 
     ev = sub.add_parser("evaluate", help="compare a reconstruction with the true skin of its CT")
     ev.add_argument("folder", type=Path, help="a reconstruction folder (written by facerecon reconstruct)")
@@ -254,13 +260,54 @@ def _reconstruct_case(args: argparse.Namespace):
     return Case.open(args.input, extract=ExtractChoice(series_uid=args.series), table=table, fit=fit)
 
 
+def _expression_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--expression", action="append", default=[], choices=tuple(PRESETS), metavar="NAME",
+                        help="also write reconstruction_NAME.ply with this expression (repeatable): "
+                             + ", ".join(PRESETS))  # fmt: skip
+    parser.add_argument("--expression-au", metavar="AU=W,...", default="",
+                        help="an expression of FACS action units, e.g. AU12=0.8,AU6=0.5 (reconstruction_custom.ply)")
+    parser.add_argument("--expression-shape", metavar="SHAPE=W,...", default="",
+                        help="... and/or of the model's shapes, e.g. mouthSmile_L=0.6 (added to --expression-au)")
+
+
+def _expressions(args: argparse.Namespace) -> dict[str, dict[str, float]]:
+    """The expressions asked for, each as shape weights (name -> {shape: weight}); errors before any CT is read."""
+    from facerecon.fitting.expressions import parse_weights, shipped_expressions
+    from facerecon.fitting.template import load_template
+    from facerecon.session.records import CUSTOM_EXPRESSION
+
+    if not (args.expression or args.expression_au or args.expression_shape):
+        return {}
+    ex = shipped_expressions(len(load_template().mesh.vertices))
+    out = {name: ex.shape_weights(name) for name in args.expression}
+    if args.expression_au or args.expression_shape:
+        out[CUSTOM_EXPRESSION] = ex.shape_weights(au=parse_weights(args.expression_au, "--expression-au"),
+                                                  shapes=parse_weights(args.expression_shape, "--expression-shape"))
+    return out
+
+
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
     from facerecon import jobs
 
+    expressions = _expressions(args)
     case = _reconstruct_case(args)
     record = _run("reconstruct", jobs.reconstruct, case, args.out, landmarks_file=args.landmarks,
-                  guides_file=args.guides, preview=not args.no_preview)  # fmt: skip
+                  guides_file=args.guides, preview=not args.no_preview, expressions=expressions)  # fmt: skip
     print_reconstruction(record, args.out, preview=not args.no_preview)
+    for name in expressions:
+        say(f"wrote {args.out}/reconstruction_{name}.ply (expression {name})")
+    return 0
+
+
+def _cmd_pose(args: argparse.Namespace) -> int:
+    from facerecon import jobs
+
+    expressions = _expressions(args)
+    if not expressions:
+        raise CliError("pose: name an expression (--expression NAME, --expression-au or --expression-shape)")
+    made = jobs.pose(args.folder, expressions)
+    for name, e in made.items():
+        say(f"wrote {args.folder}/{e['file']} (expression {name}: moved up to {e['max_moved_mm']} mm)")
     return 0
 
 
@@ -400,7 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     handlers = {"extract": _cmd_extract, "landmarks": _cmd_landmarks, "reconstruct": _cmd_reconstruct,
                 "evaluate": _cmd_evaluate, "validate": _cmd_validate, "demo": _cmd_demo, "gui": _cmd_gui,
-                "bench": _cmd_bench}  # fmt: skip
+                "bench": _cmd_bench, "pose": _cmd_pose}  # fmt: skip
     try:
         return handlers[args.command](args)
     except FaceReconError as exc:

@@ -17,9 +17,11 @@ import numpy as np
 
 from facerecon.fitting.autolandmarks import Detection
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
+from facerecon.fitting.expressions import PRESETS, ExpressionError, carry, shipped_expressions
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
-from facerecon.fitting.reconstruct import depth_uncertainty
+from facerecon.fitting.reconstruct import SkullContext, depth_uncertainty, fitted_map, skin_skull_check
 from facerecon.fitting.tables import VALIDATION_ONLY
+from facerecon.fitting.warp import ThinPlateWarp
 from facerecon.resources import resource_path
 from facerecon.volume.files import atomic_write_bytes
 from facerecon.volume.mesh import Mesh, write_ply
@@ -39,6 +41,10 @@ LANDMARK_OUTPUTS = {
     "landmarks.json": "confidences, reasons, orientation (midsagittal plane, Frankfort horizontal, rotation from the "
                       "scanner axes), registration figures, timings and provenance",
 }  # fmt: skip
+WARP_STATE = "warp_state.npz"
+EXPRESSIONS_RECORD = "expressions.json"
+CUSTOM_EXPRESSION = "custom"  # the name of an expression given by action units or shapes rather than a preset
+EXPRESSION_FILES = tuple(f"reconstruction_{n}.ply" for n in (*PRESETS, CUSTOM_EXPRESSION))
 EVALUATE_FILES = ("error_map.ply", "distances.csv", "metrics.json", "report.html", "report.pdf")
 # Each command's files, in the order the commands build on each other, with the record that marks a folder as one
 # of its results. A run replaces its own files and those of the later commands made in the same folder (they were
@@ -47,7 +53,8 @@ RESULT_SETS = (
     ("extract.json", (*EXTRACT_OUTPUTS, *OTHER_BONE, "preview.png", "extract.json")),
     ("landmarks.json", (*LANDMARK_OUTPUTS, "landmarks.png")),
     ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", "reconstruction.ply", "reconstruction.obj",
-                             "skin_targets.mrk.json", "preview.png", "reconstruction.json")),
+                             "skin_targets.mrk.json", "preview.png", WARP_STATE, *EXPRESSION_FILES, EXPRESSIONS_RECORD,
+                             "reconstruction.json")),
     ("metrics.json", EVALUATE_FILES),
 )  # fmt: skip
 
@@ -294,9 +301,12 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
 
 
 def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | None = None,
-                         timings: dict[str, float] | None = None) -> dict[str, Any]:  # fmt: skip
+                         timings: dict[str, float] | None = None,
+                         expressions: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:  # fmt: skip
     """What `facerecon reconstruct` writes: the head as PLY and OBJ, the skull landmarks (all of them, with
-    confidences, and the guides when automatic), the skin targets, and ``reconstruction.json`` last."""
+    confidences, and the guides when automatic), the skin targets, the fit's map (``warp_state.npz``, for
+    `facerecon pose`), the head with each of `expressions` (name -> shape weights), and ``reconstruction.json``
+    last."""
     out.mkdir(parents=True, exist_ok=True)
     result, template, table = case.reconstruction, case.template, case.table
     t = case.table_choice
@@ -328,10 +338,75 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
                       provenance=prov)  # fmt: skip
     write_markups(result.skin_targets, out / "skin_targets.mrk.json", name="skin targets", provenance=prov)
     files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
+    warp, linear = write_warp_state(result, out)
+    files[WARP_STATE] = "the fit's last warp and the similarity's scale and rotation (what `facerecon pose` needs)"
+    if expressions:
+        made = write_expressions(result.mesh, warp, linear, result.aligned_template.vertices, expressions, out,
+                                 comments, template.region, case.skull_context(), template)  # fmt: skip
+        files.update({e["file"]: f"the fitted head with expression {n}, the vertex order of reconstruction.ply"
+                      for n, e in made.items()})  # fmt: skip
+        files[EXPRESSIONS_RECORD] = "the expressions made: their shapes' weights, what they moved, bone checks"
     files.update(pictures or {})
     record = sealed({**reconstruction_record(case, files, timings or {}), "uncertainty": uncertainty}, out)
     write_json(out / "reconstruction.json", record)
     return record
+
+
+# --- expressions -----------------------------------------------------------------------------------------------
+def write_warp_state(result, out: Path) -> tuple[ThinPlateWarp, np.ndarray]:
+    """``warp_state.npz``: the fit's last warp (pairs and smoothing) from the aligned template, and the
+    similarity's linear part; returns them."""
+    warp, linear = fitted_map(result)
+    smoothing = warp.smoothing if warp.smoothing is not None else np.zeros(len(warp.source))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, pair_names=np.array(result.pair_names), pairs_source=warp.source,
+                        pairs_target=warp.target, smoothing=smoothing, linear=linear,
+                        aligned_template=result.aligned_template.vertices)  # fmt: skip
+    atomic_write_bytes(out / WARP_STATE, [buf.getvalue()])
+    return warp, linear
+
+
+def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray]:
+    """The warp, the similarity's linear part and the aligned template's vertices a reconstruction folder keeps."""
+    path = folder / WARP_STATE
+    if not path.is_file():
+        raise ExpressionError(f"{folder}: no {WARP_STATE} (made by facerecon reconstruct since expressions "
+                              "exist); reconstruct again")  # fmt: skip
+    with np.load(path, allow_pickle=False) as st:
+        warp = ThinPlateWarp(st["pairs_source"], st["pairs_target"], names=[str(n) for n in st["pair_names"]],
+                             smoothing=st["smoothing"])  # fmt: skip
+        return warp, st["linear"], st["aligned_template"]
+
+
+def write_expressions(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray,
+                      expressions: dict[str, dict[str, float]], out: Path, comments: list[str], region: np.ndarray,
+                      ctx: SkullContext | None, template) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """``reconstruction_NAME.ply`` for each expression (name -> shape weights) and ``expressions.json`` (merged
+    with the one `out` has); returns the entries written."""
+    ex = shipped_expressions(len(mesh.vertices))
+    path = out / EXPRESSIONS_RECORD
+    record = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+    made: dict[str, dict[str, Any]] = {}
+    for name, weights in expressions.items():
+        moved = carry(warp, linear, aligned, ex.displacement(weights), mesh.faces)
+        posed = Mesh(mesh.vertices + moved, mesh.faces)
+        file = f"reconstruction_{name}.ply"
+        spec = ", ".join(f"{s}={w:g}" for s, w in weights.items()) or "none"
+        write_ply(posed, out / file, comments=[*comments, f"expression {name}: {spec}", f"expressions {ex.version}"],
+                  vertex_scalars={"region": region.astype(np.float32)})  # fmt: skip
+        entry: dict[str, Any] = {"file": file, "shape_weights": weights, "expressions_version": ex.version,
+                                 "carried": "by the fit's Jacobian (deformation transfer), averaged over ~1 cm",
+                                 "max_moved_mm": round(float(np.linalg.norm(moved, axis=1).max()), 2),
+                                 "sha256": sha256_file(out / file)}  # fmt: skip
+        if ctx is not None:
+            check = skin_skull_check(ctx, posed, region=template.region, region_names=template.region_names)
+            entry["skin_inside_bone"] = {k: check[k] for k in ("area_inside_bone_mm2", "vertices_inside_bone",
+                                                               "max_depth_inside_bone_mm")}  # fmt: skip
+        made[name] = entry
+    record = {"tool": "facerecon", "frame": "LPS", "units": "mm", "expressions_version": ex.version,
+              "expressions_source": ex.info.get("source"), "expressions": {**record.get("expressions", {}), **made}}
+    write_json(path, record)
+    return made
 
 
 # --- evaluate --------------------------------------------------------------------------------------------------

@@ -43,7 +43,7 @@ def cli_run(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("recon")
     rc = main(["reconstruct", str(SAMPLE / "vhf_head_1mm.mha"), "--out", str(out), "--sex", "F",
                "--landmarks", str(SAMPLE / "skull_landmarks.mrk.json"),
-               "--guides", str(SAMPLE / "guides.json"), "--face-model", "ict"])  # fmt: skip
+               "--guides", str(SAMPLE / "guides.json"), "--face-model", "ict", "--expression", "smile"])  # fmt: skip
     assert rc == 0
     return out, json.loads((out / "reconstruction.json").read_text())
 
@@ -90,6 +90,42 @@ def test_the_face_prior_reshapes_the_head_between_the_landmarks_and_can_be_switc
     assert all(r.folds["triangles"] == 0 for r in fits.values())
     with pytest.raises(ReconstructionError, match="`face_model` must be one of ict, none"):
         reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(face_model="bfm"))
+
+
+def test_expressions_are_written_beside_the_head_and_pose_makes_them_again(cli_run, tmp_path, capsys):
+    """`reconstruct --expression smile` writes reconstruction_smile.ply in reconstruction.ply's vertex order;
+    `facerecon pose` makes the same head again from the folder alone (no refit) and adds others."""
+    import shutil
+
+    from facerecon.volume.mesh import read_ply_vertex_property
+
+    out, record = cli_run
+    head, smile = read_ply(out / "reconstruction.ply"), read_ply(out / "reconstruction_smile.ply")
+    assert np.array_equal(head.faces, smile.faces) and head.vertices.shape == smile.vertices.shape
+    assert np.array_equal(read_ply_vertex_property(out / "reconstruction_smile.ply", "region"),
+                          read_ply_vertex_property(out / "reconstruction.ply", "region"))  # fmt: skip
+    # The lips move by centimetres (measured median 15 mm), the back of the head stays (scalp median 0; the
+    # model's smile does move the skin under the chin, the neck region's median 0.8 mm).
+    moved = np.linalg.norm(smile.vertices - head.vertices, axis=1)
+    template = load_template()
+    assert np.median(moved[template.region_mask("lips")]) > 5.0
+    assert np.median(moved[template.region_mask("scalp")]) < 0.05
+    made = json.loads((out / "expressions.json").read_text())["expressions"]
+    assert made["smile"]["shape_weights"] == {"cheekSquint_L": 1.0, "cheekSquint_R": 1.0, "mouthSmile_L": 1.0,
+                                              "mouthSmile_R": 1.0}  # fmt: skip
+    assert "reconstruction_smile.ply" in record["outputs"] and "warp_state.npz" in record["outputs"]
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    assert main(["pose", str(copy), "--expression", "smile", "--expression-au", "AU27=0.3"]) == 0
+    assert "reconstruction_custom.ply" in capsys.readouterr().out
+    again = read_ply(copy / "reconstruction_smile.ply")
+    # float32 positions on both sides: the same head to the PLY's rounding (~1e-4 mm at these coordinates).
+    assert np.abs(again.vertices - smile.vertices).max() < 1e-3
+    assert set(json.loads((copy / "expressions.json").read_text())["expressions"]) == {"smile", "custom"}
+    (copy / "warp_state.npz").unlink()
+    assert main(["pose", str(copy), "--expression", "sad"]) == 2
+    assert "no warp_state.npz" in capsys.readouterr().err
+    assert not (copy / "reconstruction_sad.ply").exists()
 
 
 def test_markups_outputs_validate(cli_run, shared_data):
