@@ -1,0 +1,54 @@
+#!/usr/bin/env python
+"""Render every expression preset on a reconstruction, frontal and oblique, into one PNG (``docs/expressions/``).
+
+Usage::
+
+    facerecon reconstruct resources/samples/vhf/vhf_head_1mm.mha --out /tmp/recon \\
+        --landmarks resources/samples/vhf/skull_landmarks.mrk.json --guides resources/samples/vhf/guides.json
+    python scripts/render_expressions.py /tmp/recon docs/expressions/presets_sample.png
+
+The shapes are carried by the folder's own fit (``warp_state.npz``), as `facerecon pose` does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from facerecon.fitting.expressions import PRESETS, carry, shipped_expressions
+from facerecon.render import centre_radius, panels, set_view, to_pyvista, write_png
+from facerecon.session.records import read_warp_state
+from facerecon.volume.mesh import Mesh, read_ply
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("folder", type=Path, help="a reconstruction folder")
+    ap.add_argument("out", type=Path, help="the PNG to write")
+    args = ap.parse_args(argv)
+    head = read_ply(args.folder / "reconstruction.ply")
+    warp, linear, aligned = read_warp_state(args.folder)
+    ex = shipped_expressions(len(head.vertices))
+    record = json.loads((args.folder / "reconstruction.json").read_text())
+    centre, radius = centre_radius(head)
+    with panels((2, len(PRESETS)), (220 * len(PRESETS), 470)) as pl:
+        for k, name in enumerate(PRESETS):
+            weights = ex.shape_weights(name)
+            posed = Mesh(head.vertices + carry(warp, linear, aligned, ex.displacement(weights), head.faces), head.faces)
+            for row, view in enumerate(("front", "oblique")):
+                pl.subplot(row, k)
+                pl.add_mesh(to_pyvista(posed), color="#d9b49a", smooth_shading=True, specular=0.2)
+                if row == 0:
+                    pl.add_text(name, font_size=11, color="black")
+                set_view(pl, centre + [0.0, 0.0, -10.0], radius * 0.6, view)
+        image = pl.screenshot(return_img=True)
+    write_png(image, args.out, {"Software": "scripts/render_expressions.py",
+                                "Source": f"{args.folder} (input sha256 {record['input']['sha256']}); "
+                                          f"expressions {ex.version}"})  # fmt: skip
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
