@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from facerecon.fitting.colour import Colours
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
 from facerecon.fitting.template import load_template
@@ -129,10 +130,12 @@ def render_landmark_picture(case: Case, path: Path, software: str, provenance: d
 
 def reconstruct(case: Case, out: Path, *, landmarks_file: Path | None = None, guides_file: Path | None = None,
                 preview: bool = True, expressions: dict[str, dict[str, float]] | None = None,
-                progress: Progress | None = None, cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
+                colours: Colours | None = None, progress: Progress | None = None,
+                cancel: CancelToken | None = None) -> dict[str, Any]:  # fmt: skip
     """`facerecon reconstruct`: the case's landmarks from `landmarks_file` or placed automatically, the guides
     from `guides_file` or measured with them; the fit; its files, pictures and ``reconstruction.json``; the head
-    with each of `expressions` (name -> shape weights, :meth:`Expressions.shape_weights`) beside it."""
+    with each of `expressions` (name -> shape weights, :meth:`Expressions.shape_weights`) beside it; the texture,
+    the OBJ's material and the glb coloured by `colours` (default :data:`DEFAULT_COLOURS`)."""
     check_writable_folder(out)
     mon = monitor(progress, cancel)
     t0 = time.perf_counter()
@@ -157,12 +160,13 @@ def reconstruct(case: Case, out: Path, *, landmarks_file: Path | None = None, gu
                    versus_true_skin=fit_t["versus_true_skin"])
     mon(0.9, "writing")
     with result_set(out, replaces=records.replaced_by("reconstruction.json", out)) as staged:
-        return _write_reconstruction(case, staged, landmarks_file is None, preview, t0, timings, expressions)
+        return _write_reconstruction(case, staged, landmarks_file is None, preview, t0, timings, expressions,
+                                     colours)  # fmt: skip
 
 
 def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool, t0: float,
-                          timings: dict[str, Any],
-                          expressions: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:  # fmt: skip
+                          timings: dict[str, Any], expressions: dict[str, dict[str, float]] | None = None,
+                          colours: Colours | None = None) -> dict[str, Any]:  # fmt: skip
     pictures: dict[str, str] = {}
     if preview:
         t = time.perf_counter()
@@ -180,7 +184,8 @@ def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool,
         pictures.update(RECON_PREVIEW)
         timings["preview"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
-    return records.write_reconstruction(case, out, pictures=pictures, timings=timings, expressions=expressions)
+    return records.write_reconstruction(case, out, pictures=pictures, timings=timings, expressions=expressions,
+                                        colours=colours)  # fmt: skip
 
 
 def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, dict[str, Any]]:

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from facerecon import __version__
+from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, parse_hsv
 from facerecon.fitting.expressions import PRESETS
 from facerecon.fitting.face_model import FACE_MODELS
 from facerecon.fitting.tables import SHIPPED
@@ -120,6 +121,11 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--series", metavar="UID", help="DICOM SeriesInstanceUID to use")
     rc.add_argument("--no-preview", action="store_true", help="skip preview.png")
     _expression_arguments(rc)
+    for part, default in (("skin", DEFAULT_COLOURS.skin), ("lip", DEFAULT_COLOURS.lips),
+                          ("brow", DEFAULT_COLOURS.brows)):  # fmt: skip
+        rc.add_argument(f"--{part}-color", metavar="H,S,V", default=",".join(f"{x:g}" for x in default),
+                        help=f"{part} colour in the texture and the glb: hue (degrees), saturation, value (0-1); "
+                             f"default %(default)s")  # fmt: skip
 
     po = sub.add_parser("pose", help="the head of a reconstruction folder with expressions, without refitting")
     po.add_argument("folder", type=Path, help="a reconstruction folder (written by facerecon reconstruct)")
@@ -290,9 +296,12 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     from facerecon import jobs
 
     expressions = _expressions(args)
+    colours = Colours(parse_hsv(args.skin_color, "--skin-color"), parse_hsv(args.lip_color, "--lip-color"),
+                      parse_hsv(args.brow_color, "--brow-color"))  # fmt: skip
     case = _reconstruct_case(args)
     record = _run("reconstruct", jobs.reconstruct, case, args.out, landmarks_file=args.landmarks,
-                  guides_file=args.guides, preview=not args.no_preview, expressions=expressions)  # fmt: skip
+                  guides_file=args.guides, preview=not args.no_preview, expressions=expressions,
+                  colours=colours)  # fmt: skip
     print_reconstruction(record, args.out, preview=not args.no_preview)
     for name in expressions:
         say(f"wrote {args.out}/reconstruction_{name}.ply (expression {name})")
@@ -337,8 +346,8 @@ def print_reconstruction(record: dict, out: Path, *, preview: bool) -> None:
     say(f"versus the true skin of this CT (face, {v['vertices']} vertices): mean |d| {v['mean_abs_mm']} mm, "
           f"{v['within_2_5mm_pct']} % within 2.5 mm, {v['within_5mm_pct']} % within 5 mm "
           f"(one-directional, vertex-weighted; see reconstruction.json)")  # fmt: skip
-    say(f"wrote {out}/reconstruction.ply, .obj, skull_landmarks.mrk.json, skin_targets.mrk.json, "
-          f"reconstruction.json" + (", preview.png" if preview else ""))  # fmt: skip
+    say(f"wrote {out}/reconstruction.ply, .obj (+ .mtl, reconstruction_texture.png), .glb, skull_landmarks.mrk.json, "
+          f"skin_targets.mrk.json, reconstruction.json" + (", preview.png" if preview else ""))  # fmt: skip
     say(f"total {record['timings_s']['total']:.1f} s")
 
 

@@ -8,14 +8,17 @@ Every writer computes everything before its first file, writes each file atomica
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from facerecon.fitting.autolandmarks import Detection
+from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, texture, texture_uv
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
 from facerecon.fitting.expressions import PRESETS, ExpressionError, carry, shipped_expressions
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
@@ -24,6 +27,7 @@ from facerecon.fitting.tables import VALIDATION_ONLY
 from facerecon.fitting.warp import ThinPlateWarp
 from facerecon.resources import resource_path
 from facerecon.volume.files import atomic_write_bytes
+from facerecon.volume.gltf import GltfMesh, write_glb
 from facerecon.volume.mesh import Mesh, write_ply
 
 from .case import Case
@@ -54,6 +58,7 @@ RESULT_SETS = (
     ("landmarks.json", (*LANDMARK_OUTPUTS, "landmarks.png")),
     ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", "reconstruction.ply", "reconstruction.obj",
                              "skin_targets.mrk.json", "preview.png", WARP_STATE, *EXPRESSION_FILES, EXPRESSIONS_RECORD,
+                             "reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png",
                              "reconstruction.json")),
     ("metrics.json", EVALUATE_FILES),
 )  # fmt: skip
@@ -211,9 +216,13 @@ def landmarks_record(case: Case, source: dict[str, Any], outputs: dict[str, str]
 
 
 # --- reconstruct -----------------------------------------------------------------------------------------------
-def write_obj(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, path: Path, comments: list[str]) -> None:
-    """Wavefront OBJ with texture coordinates (positions in LPS mm, stated in the header)."""
+def write_obj(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, path: Path, comments: list[str],
+              material: str | None = None) -> None:  # fmt: skip
+    """Wavefront OBJ with texture coordinates (positions in LPS mm, stated in the header); with `material`, it
+    uses the material of that name from ``<stem>.mtl`` beside it."""
     lines = ["# facerecon reconstruction, frame LPS, units mm"] + [f"# {c}".replace("\n", " ") for c in comments]
+    if material is not None:
+        lines += [f"mtllib {path.stem}.mtl", f"usemtl {material}"]
     lines += [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in mesh.vertices]
     lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
     f, t = mesh.faces + 1, face_uv + 1
@@ -302,11 +311,12 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
 
 def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | None = None,
                          timings: dict[str, float] | None = None,
-                         expressions: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:  # fmt: skip
+                         expressions: dict[str, dict[str, float]] | None = None,
+                         colours: Colours | None = None) -> dict[str, Any]:  # fmt: skip
     """What `facerecon reconstruct` writes: the head as PLY and OBJ, the skull landmarks (all of them, with
     confidences, and the guides when automatic), the skin targets, the fit's map (``warp_state.npz``, for
-    `facerecon pose`), the head with each of `expressions` (name -> shape weights), and ``reconstruction.json``
-    last."""
+    `facerecon pose`), the coloured head (texture, ``.mtl``, ``reconstruction.glb`` with every preset as a morph
+    target), the head with each of `expressions` (name -> shape weights), and ``reconstruction.json`` last."""
     out.mkdir(parents=True, exist_ok=True)
     result, template, table = case.reconstruction, case.template, case.table
     t = case.table_choice
@@ -321,13 +331,14 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     if sd is not None:
         scalars["depth_sd_mm"] = sd.astype(np.float32)
     write_ply(result.mesh, out / "reconstruction.ply", comments=comments, vertex_scalars=scalars)
-    write_obj(result.mesh, template.uv, template.face_uv, out / "reconstruction.obj", comments)
+    write_obj(result.mesh, texture_uv(template), template.face_uv, out / "reconstruction.obj", comments, "skin")
     prov = reconstruction_provenance(case)
     files: dict[str, str] = {
         "reconstruction.ply": "fitted head, template vertex order, LPS mm, per-vertex region code"
         + ("; depth_sd_mm: the SD of the surface along its normal from the table's depth SDs" if sd is not None
            else ""),
-        "reconstruction.obj": "the same with the template's texture coordinates",
+        "reconstruction.obj": "the same with the template's texture coordinates and its material "
+                              "(reconstruction.mtl, reconstruction_texture.png)",
         "skull_landmarks.mrk.json": "skull landmarks (3D Slicer markups, LPS)",
     }
     if case.landmarks_source.get("kind") == "automatic":
@@ -340,6 +351,8 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
     warp, linear = write_warp_state(result, out)
     files[WARP_STATE] = "the fit's last warp and the similarity's scale and rotation (what `facerecon pose` needs)"
+    files.update(write_textured(result.mesh, warp, linear, result.aligned_template.vertices, template,
+                                colours or DEFAULT_COLOURS, out, comments))  # fmt: skip
     if expressions:
         made = write_expressions(result.mesh, warp, linear, result.aligned_template.vertices, expressions, out,
                                  comments, template.region, case.skull_context(), template)  # fmt: skip
@@ -364,6 +377,45 @@ def write_warp_state(result, out: Path) -> tuple[ThinPlateWarp, np.ndarray]:
                         aligned_template=result.aligned_template.vertices)  # fmt: skip
     atomic_write_bytes(out / WARP_STATE, [buf.getvalue()])
     return warp, linear
+
+
+def _png_text(text: dict[str, str]):
+    from PIL.PngImagePlugin import PngInfo
+
+    info = PngInfo()
+    for key, value in text.items():
+        info.add_text(key, value)
+    return info
+
+
+
+def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, template,
+                   colours: Colours, out: Path, comments: list[str]) -> dict[str, str]:  # fmt: skip
+    """The head in colour: ``reconstruction_texture.png`` (skin, lips, brows on the template's UVs) with
+    ``reconstruction.mtl`` for the OBJ, and ``reconstruction.glb`` (the textured head, node "skin", every
+    expression preset but neutral as a named morph target, carried as :func:`write_expressions` does)."""
+    image = texture(template, colours)
+    png = io.BytesIO()
+    Image.fromarray(image).save(png, format="PNG", pnginfo=_png_text({"Software": "facerecon reconstruct",
+                                                                      "Source": "; ".join(comments)}))  # fmt: skip
+    atomic_write_bytes(out / "reconstruction_texture.png", [png.getvalue()])
+    mtl = ["# facerecon reconstruction material", "newmtl skin", "Ka 0 0 0", "Kd 1 1 1", "Ks 0.05 0.05 0.05",
+           "Ns 20", "d 1", "illum 2", "map_Kd reconstruction_texture.png"]  # fmt: skip
+    atomic_write_bytes(out / "reconstruction.mtl", [("\n".join(mtl) + "\n").encode()])
+    ex = shipped_expressions(len(mesh.vertices))
+    targets = {n: carry(warp, linear, aligned, ex.displacement(ex.shape_weights(n)), mesh.faces)
+               for n in PRESETS if n != "neutral"}  # fmt: skip
+    write_glb(out / "reconstruction.glb", [GltfMesh("skin", mesh, texture_uv(template), template.face_uv, image,
+                                                    targets=targets)],
+              centre=mesh.vertices.mean(0),
+              extras={"comments": comments, "frame": "glTF: +Y = superior, +Z = anterior, metres, about the head's "
+                      "centre (LPS mm at the head's centre: " + ", ".join(f"{x:.2f}" for x in mesh.vertices.mean(0))
+                      + ")", "colours_hsv": dataclasses.asdict(colours), "expressions_version": ex.version,
+                      "morph_targets": "the expression presets, carried by the fit's Jacobian"})  # fmt: skip
+    return {"reconstruction.glb": "the textured head for viewers (glTF 2.0 binary; the presets as morph targets)",
+            "reconstruction.mtl": "the OBJ's material", "reconstruction_texture.png": "skin, lip and brow colours "
+            "on the template's UVs (HSV " + "; ".join(f"{k} {v}" for k, v in dataclasses.asdict(colours).items())
+            + ")"}  # fmt: skip
 
 
 def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray]:

@@ -128,6 +128,30 @@ def test_expressions_are_written_beside_the_head_and_pose_makes_them_again(cli_r
     assert not (copy / "reconstruction_sad.ply").exists()
 
 
+def test_the_textured_head_opens_in_other_readers(cli_run):
+    """reconstruction.glb (glTF 2.0 binary) loads in trimesh with its texture, one mesh "skin" and the expression
+    presets as named morph targets; the OBJ names its material, which names the texture PNG."""
+    import pygltflib
+    import trimesh
+
+    out, record = cli_run
+    scene = trimesh.load(out / "reconstruction.glb")
+    assert list(scene.geometry) == ["skin"]
+    skin = scene.geometry["skin"]
+    assert skin.visual.material.baseColorTexture.size == (2048, 1024)  # two UV tiles side by side
+    # glTF is +Y up and metres: the head (with its neck) is some 0.25 m tall, taller than it is deep along Z.
+    assert 0.15 < np.ptp(skin.vertices[:, 1]) < 0.4 and np.ptp(skin.vertices[:, 2]) < np.ptp(skin.vertices[:, 1])
+    gl = pygltflib.GLTF2().load(str(out / "reconstruction.glb"))
+    mesh = gl.meshes[0]
+    assert mesh.extras["targetNames"] == ["smile", "worried", "sad", "surprise", "anger", "disgust"]
+    assert len(mesh.primitives[0].targets) == 6 and mesh.weights == [0.0] * 6
+    assert gl.asset.extras["colours_hsv"]["skin"] == [24.0, 0.38, 0.78]
+    obj = (out / "reconstruction.obj").read_text().splitlines()
+    assert "mtllib reconstruction.mtl" in obj[:10] and "usemtl skin" in obj[:10]
+    assert "map_Kd reconstruction_texture.png" in (out / "reconstruction.mtl").read_text()
+    assert {"reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png"} <= set(record["outputs"])
+
+
 def test_markups_outputs_validate(cli_run, shared_data):
     import jsonschema
 
