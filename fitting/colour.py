@@ -33,6 +33,7 @@ class Colours:
     skin: tuple[float, float, float] = (24.0, 0.38, 0.78)  # a light-medium skin tone
     lips: tuple[float, float, float] = (355.0, 0.42, 0.62)
     brows: tuple[float, float, float] = (25.0, 0.45, 0.22)  # dark brown
+    iris: tuple[float, float, float] = (30.0, 0.55, 0.35)  # brown (the eyes' meshes, :mod:`.eyes`)
 
 
 DEFAULT_COLOURS = Colours()

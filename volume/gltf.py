@@ -27,7 +27,8 @@ _LPS_TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]) / 
 @dataclass
 class GltfMesh:
     """One named mesh: LPS mm vertices, triangles, optional per-corner UVs (``face_uv`` indexes ``uv``), an
-    optional RGB texture (uint8 image, row 0 at v = 1) or a flat colour, and morph targets (name -> (V, 3) mm)."""
+    optional RGB texture (uint8 image, row 0 at v = 1), per-vertex colours or a flat colour, and morph targets
+    (name -> (V, 3) mm)."""
 
     name: str
     mesh: Mesh
@@ -36,6 +37,7 @@ class GltfMesh:
     texture: np.ndarray | None = None
     colour: tuple[float, float, float] = (0.8, 0.8, 0.8)
     targets: dict[str, np.ndarray] = field(default_factory=dict)
+    vertex_colours: np.ndarray | None = None  # (V, 3) uint8 RGB, multiplied with the colour
 
 
 def to_gltf_frame(points_lps: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -82,6 +84,9 @@ def write_glb(path: str | Path, meshes: list[GltfMesh], *, centre: np.ndarray, e
         nrm = (m.mesh.vertex_normals()[keep] @ _LPS_TO_GLTF.T * 1000.0).astype(np.float32)
         attrs = g.Attributes(POSITION=add(pos, g.VEC3, g.FLOAT, g.ARRAY_BUFFER, minmax=True),
                              NORMAL=add(nrm, g.VEC3, g.FLOAT, g.ARRAY_BUFFER))  # fmt: skip
+        if m.vertex_colours is not None:
+            attrs.COLOR_0 = add((np.asarray(m.vertex_colours)[keep] / 255.0).astype(np.float32), g.VEC3, g.FLOAT,
+                                g.ARRAY_BUFFER)  # fmt: skip
         pbr = g.PbrMetallicRoughness(baseColorFactor=[*m.colour, 1.0], metallicFactor=0.0, roughnessFactor=0.7)
         if uv is not None and m.texture is not None:
             # glTF's v runs down the image: v' = 1 - v.

@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--no-preview", action="store_true", help="skip preview.png")
     _expression_arguments(rc)
     for part, default in (("skin", DEFAULT_COLOURS.skin), ("lip", DEFAULT_COLOURS.lips),
-                          ("brow", DEFAULT_COLOURS.brows)):  # fmt: skip
+                          ("brow", DEFAULT_COLOURS.brows), ("iris", DEFAULT_COLOURS.iris)):  # fmt: skip
         rc.add_argument(f"--{part}-color", metavar="H,S,V", default=",".join(f"{x:g}" for x in default),
                         help=f"{part} colour in the texture and the glb: hue (degrees), saturation, value (0-1); "
                              f"default %(default)s")  # fmt: skip
@@ -297,7 +297,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 
     expressions = _expressions(args)
     colours = Colours(parse_hsv(args.skin_color, "--skin-color"), parse_hsv(args.lip_color, "--lip-color"),
-                      parse_hsv(args.brow_color, "--brow-color"))  # fmt: skip
+                      parse_hsv(args.brow_color, "--brow-color"), parse_hsv(args.iris_color, "--iris-color"))
     case = _reconstruct_case(args)
     record = _run("reconstruct", jobs.reconstruct, case, args.out, landmarks_file=args.landmarks,
                   guides_file=args.guides, preview=not args.no_preview, expressions=expressions,

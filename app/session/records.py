@@ -21,6 +21,7 @@ from facerecon.fitting.autolandmarks import Detection
 from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, texture, texture_uv
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
 from facerecon.fitting.expressions import PRESETS, ExpressionError, carry, shipped_expressions
+from facerecon.fitting.eyes import place_eyes
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
 from facerecon.fitting.reconstruct import SkullContext, depth_uncertainty, fitted_map, skin_skull_check
 from facerecon.fitting.tables import VALIDATION_ONLY
@@ -58,7 +59,7 @@ RESULT_SETS = (
     ("landmarks.json", (*LANDMARK_OUTPUTS, "landmarks.png")),
     ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", "reconstruction.ply", "reconstruction.obj",
                              "skin_targets.mrk.json", "preview.png", WARP_STATE, *EXPRESSION_FILES, EXPRESSIONS_RECORD,
-                             "reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png",
+                             "reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png", "eyes.ply",
                              "reconstruction.json")),
     ("metrics.json", EVALUATE_FILES),
 )  # fmt: skip
@@ -352,7 +353,8 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     warp, linear = write_warp_state(result, out)
     files[WARP_STATE] = "the fit's last warp and the similarity's scale and rotation (what `facerecon pose` needs)"
     files.update(write_textured(result.mesh, warp, linear, result.aligned_template.vertices, template,
-                                colours or DEFAULT_COLOURS, out, comments))  # fmt: skip
+                                colours or DEFAULT_COLOURS, out, comments, result.skull_landmarks,
+                                result.extra["head_frame"]))  # fmt: skip
     if expressions:
         made = write_expressions(result.mesh, warp, linear, result.aligned_template.vertices, expressions, out,
                                  comments, template.region, case.skull_context(), template)  # fmt: skip
@@ -390,10 +392,12 @@ def _png_text(text: dict[str, str]):
 
 
 def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, template,
-                   colours: Colours, out: Path, comments: list[str]) -> dict[str, str]:  # fmt: skip
+                   colours: Colours, out: Path, comments: list[str], skull_landmarks: LandmarkSet,
+                   head_frame: dict[str, Any]) -> dict[str, str]:  # fmt: skip
     """The head in colour: ``reconstruction_texture.png`` (skin, lips, brows on the template's UVs) with
-    ``reconstruction.mtl`` for the OBJ, and ``reconstruction.glb`` (the textured head, node "skin", every
-    expression preset but neutral as a named morph target, carried as :func:`write_expressions` does)."""
+    ``reconstruction.mtl`` for the OBJ, the eyeballs in the skull's orbits (``eyes.ply``, :mod:`.eyes`), and
+    ``reconstruction.glb`` (the textured head, node "skin", every expression preset but neutral as a named morph
+    target, carried as :func:`write_expressions` does; nodes "eye_L", "eye_R")."""
     image = texture(template, colours)
     png = io.BytesIO()
     Image.fromarray(image).save(png, format="PNG", pnginfo=_png_text({"Software": "facerecon reconstruct",
@@ -405,14 +409,29 @@ def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned:
     ex = shipped_expressions(len(mesh.vertices))
     targets = {n: carry(warp, linear, aligned, ex.displacement(ex.shape_weights(n)), mesh.faces)
                for n in PRESETS if n != "neutral"}  # fmt: skip
+    frame = {k: np.asarray(v, float) for k, v in head_frame.items()}
+    eyes, notes = place_eyes(skull_landmarks, frame["left"], frame["anterior"], frame["superior"], colours.iris)
+    files: dict[str, str] = {}
+    if eyes:
+        both = Mesh(np.vstack([e.mesh.vertices for e in eyes]),
+                    np.vstack([e.mesh.faces + sum(len(x.mesh.vertices) for x in eyes[:k]) for k, e in enumerate(eyes)]))
+        write_ply(both, out / "eyes.ply", comments=[*comments, "eyeballs: Stephan et al. 2009 placement, 16 mm "
+                                                     "projection"], vertex_colors=np.vstack([e.colours for e in eyes]))
+        files["eyes.ply"] = ("the eyeballs in this skull's orbits (" + ", ".join(e.side for e in eyes) + "), LPS mm, "
+                             "vertex colours" + "".join(f"; {n}" for n in notes))  # fmt: skip
+    gl_eyes = [GltfMesh(f"eye_{e.side}", e.mesh, colour=(1.0, 1.0, 1.0), vertex_colours=e.colours) for e in eyes]
     write_glb(out / "reconstruction.glb", [GltfMesh("skin", mesh, texture_uv(template), template.face_uv, image,
-                                                    targets=targets)],
+                                                    targets=targets), *gl_eyes],
               centre=mesh.vertices.mean(0),
               extras={"comments": comments, "frame": "glTF: +Y = superior, +Z = anterior, metres, about the head's "
                       "centre (LPS mm at the head's centre: " + ", ".join(f"{x:.2f}" for x in mesh.vertices.mean(0))
                       + ")", "colours_hsv": dataclasses.asdict(colours), "expressions_version": ex.version,
-                      "morph_targets": "the expression presets, carried by the fit's Jacobian"})  # fmt: skip
-    return {"reconstruction.glb": "the textured head for viewers (glTF 2.0 binary; the presets as morph targets)",
+                      "morph_targets": "the expression presets, carried by the fit's Jacobian",
+                      "eyes": {e.side: {"centre_lps_mm": e.centre.round(2).tolist(),
+                                        "corneal_apex_lps_mm": e.apex.round(2).tolist()} for e in eyes},
+                      "eye_notes": notes})  # fmt: skip
+    return {**files, "reconstruction.glb": "the textured head for viewers (glTF 2.0 binary: skin with the presets as "
+            "morph targets, " + ("eyes" if eyes else "no eyes") + ")",
             "reconstruction.mtl": "the OBJ's material", "reconstruction_texture.png": "skin, lip and brow colours "
             "on the template's UVs (HSV " + "; ".join(f"{k} {v}" for k, v in dataclasses.asdict(colours).items())
             + ")"}  # fmt: skip

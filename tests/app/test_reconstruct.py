@@ -129,14 +129,18 @@ def test_expressions_are_written_beside_the_head_and_pose_makes_them_again(cli_r
 
 
 def test_the_textured_head_opens_in_other_readers(cli_run):
-    """reconstruction.glb (glTF 2.0 binary) loads in trimesh with its texture, one mesh "skin" and the expression
-    presets as named morph targets; the OBJ names its material, which names the texture PNG."""
+    """reconstruction.glb (glTF 2.0 binary) loads in trimesh with three meshes — the textured skin with the
+    expression presets as named morph targets, and the eyes —; the OBJ names its material, which names the
+    texture PNG."""
     import pygltflib
     import trimesh
 
     out, record = cli_run
     scene = trimesh.load(out / "reconstruction.glb")
-    assert list(scene.geometry) == ["skin"]
+    assert list(scene.geometry) == ["skin", "eye_L", "eye_R"]
+    # Sclera, iris and pupil as vertex colours (glTF COLOR_0; trimesh keeps them beside the PBR material).
+    colours = scene.geometry["eye_L"].visual.vertex_attributes["color"]
+    assert colours.min() < 0.05 and colours.max() > 0.9
     skin = scene.geometry["skin"]
     assert skin.visual.material.baseColorTexture.size == (2048, 1024)  # two UV tiles side by side
     # glTF is +Y up and metres: the head (with its neck) is some 0.25 m tall, taller than it is deep along Z.
@@ -149,7 +153,8 @@ def test_the_textured_head_opens_in_other_readers(cli_run):
     obj = (out / "reconstruction.obj").read_text().splitlines()
     assert "mtllib reconstruction.mtl" in obj[:10] and "usemtl skin" in obj[:10]
     assert "map_Kd reconstruction_texture.png" in (out / "reconstruction.mtl").read_text()
-    assert {"reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png"} <= set(record["outputs"])
+    assert {"reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png", "eyes.ply"} <= set(
+        record["outputs"])
 
 
 def test_markups_outputs_validate(cli_run, shared_data):
