@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from facerecon.fitting.colour import Colours
+from facerecon.fitting.colour import Colours, texture_uv
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
 from facerecon.fitting.template import load_template
@@ -168,6 +168,7 @@ def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool,
                           timings: dict[str, Any], expressions: dict[str, dict[str, float]] | None = None,
                           colours: Colours | None = None) -> dict[str, Any]:  # fmt: skip
     pictures: dict[str, str] = {}
+    look = records.head_look(case, colours)
     if preview:
         t = time.perf_counter()
         if automatic:
@@ -179,13 +180,15 @@ def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool,
         s, t_ = case.surfaces, case.table_choice
         render_reconstruction(case.reconstruction.mesh, s.skull, s.skin, out / "preview.png",
                               title=f"{case.title} {t_.sex} {t_.build}",
+                              texture=(texture_uv(case.template), case.template.face_uv, look.image),
+                              eyes=[(e.mesh, e.colours) for e in look.eyes],
                               provenance={"Software": "facerecon reconstruct",
                                           "Source": "; ".join(records.mesh_comments(case, "reconstruct"))})  # fmt: skip
         pictures.update(RECON_PREVIEW)
         timings["preview"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     return records.write_reconstruction(case, out, pictures=pictures, timings=timings, expressions=expressions,
-                                        colours=colours)  # fmt: skip
+                                        look=look)  # fmt: skip
 
 
 def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, dict[str, Any]]:

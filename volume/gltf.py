@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from .files import atomic_write_bytes
-from .mesh import Mesh
+from .mesh import Mesh, split_at_uv_seams
 
 __all__ = ["GltfMesh", "to_gltf_frame", "write_glb"]
 
@@ -47,12 +47,9 @@ def to_gltf_frame(points_lps: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 def _split_at_seams(m: GltfMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """(vertex index per glTF vertex, triangles in glTF vertices, UVs per glTF vertex or None)."""
-    faces = m.mesh.faces
     if m.uv is None or m.face_uv is None:
-        return np.arange(len(m.mesh.vertices)), faces, None
-    pairs = np.stack([faces.ravel(), m.face_uv.ravel()], axis=1)
-    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
-    return unique[:, 0], inverse.reshape(faces.shape), m.uv[unique[:, 1]]
+        return np.arange(len(m.mesh.vertices)), m.mesh.faces, None
+    return split_at_uv_seams(m.mesh.faces, m.uv, m.face_uv)
 
 
 def write_glb(path: str | Path, meshes: list[GltfMesh], *, centre: np.ndarray, extras: dict[str, Any]) -> None:

@@ -98,6 +98,15 @@ _PLY_TYPES = {
 }  # fmt: skip
 
 
+def split_at_uv_seams(faces: np.ndarray, uv: np.ndarray, face_uv: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-corner texture coordinates (``face_uv`` indexes ``uv``) as per-vertex ones, as glTF and VTK need them:
+    a vertex is split where its corners have different UVs. Returns (the original vertex of each new vertex, the
+    triangles in new vertices, the UV of each new vertex)."""
+    pairs = np.stack([np.asarray(faces).ravel(), np.asarray(face_uv).ravel()], axis=1)
+    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    return unique[:, 0], inverse.reshape(np.shape(faces)), np.asarray(uv)[unique[:, 1]]
+
+
 def write_ply(mesh: Mesh, path: str | Path, **options: Any) -> None:
     """Write :func:`ply_bytes` of `mesh` to `path` atomically (temporary file, then rename)."""
     atomic_write_bytes(path, ply_bytes(mesh, **options))

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from facerecon.volume.files import atomic_write_bytes
-from facerecon.volume.mesh import Mesh
+from facerecon.volume.mesh import Mesh, split_at_uv_seams
 
 SKIN_RGB = (0.93, 0.76, 0.65)
 BONE_RGB = (0.95, 0.92, 0.82)
@@ -122,19 +122,38 @@ def write_png(image: np.ndarray, path: Path, text: dict[str, str] | None = None)
     atomic_write_bytes(path, [png_bytes(image, text)])
 
 
+def textured(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, image: np.ndarray):
+    """A pyvista mesh and texture of `mesh` with per-corner UVs and an RGB `image` (row 0 at v = 1)."""
+    import pyvista as pv
+
+    keep, faces, uv_v = split_at_uv_seams(mesh.faces, uv, face_uv)
+    poly = to_pyvista(Mesh(mesh.vertices[keep], faces), normals=False)
+    poly.active_texture_coordinates = uv_v.astype(np.float32)
+    return poly, pv.Texture(np.ascontiguousarray(image))  # pyvista takes row 0 as the top (v = 1)
+
+
 def render_reconstruction(
     recon: Mesh, skull: Mesh, true_skin: Mesh | None, path: str | Path, *, title: str = "", window_size=(1400, 1300),
-    provenance: dict[str, str] | None = None,
+    provenance: dict[str, str] | None = None, texture: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    eyes: list[tuple[Mesh, np.ndarray]] = (),
 ) -> Path:
-    """2 × 2 panel: the reconstruction front and left; over the skull (front); over the true skin (left)."""
+    """2 × 2 panel: the reconstruction front and left (in colour with `texture`, (uv, face_uv, image), and the
+    `eyes`, (mesh, RGB per vertex)); over the skull (front); over the true skin (left)."""
     path = Path(path)
     with panels((2, 2), window_size) as plotter:
         recon_pv, skull_pv = to_pyvista(recon, normals=False), to_pyvista(skull, normals=False)
         truth_pv = to_pyvista(true_skin, normals=False) if true_skin is not None else None
         centre, radius = centre_radius(recon)
+        coloured = [(recon_pv, SKIN_RGB, 1.0)]
+        if texture is not None:
+            coloured = [(*textured(recon, *texture), 1.0)]
+        for mesh, rgb in eyes:
+            eye = to_pyvista(mesh, normals=False)
+            eye.point_data["RGB"] = rgb
+            coloured.append((eye, "RGB", 1.0))
         views = [
-            ((0, 0), "front", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
-            ((0, 1), "left", "reconstruction", [(recon_pv, SKIN_RGB, 1.0)]),
+            ((0, 0), "front", "reconstruction", coloured),
+            ((0, 1), "left", "reconstruction", coloured),
             ((1, 0), "front", "over the skull", [(skull_pv, BONE_RGB, 1.0), (recon_pv, SKIN_RGB, 0.4)]),
         ]
         if truth_pv is not None:
@@ -144,7 +163,12 @@ def render_reconstruction(
             plotter.subplot(r, c)
             plotter.set_background("#1d232b")
             for mesh, colour, opacity in meshes:
-                plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
+                if isinstance(colour, str):  # per-vertex RGB
+                    plotter.add_mesh(mesh, scalars=colour, rgb=True, smooth_shading=True, specular=0.3)
+                elif isinstance(colour, tuple):
+                    plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
+                else:  # a texture
+                    plotter.add_mesh(mesh, texture=colour, smooth_shading=True, specular=0.1)
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
             set_view(plotter, centre, radius * 0.8, view)
         image = plotter.screenshot(return_img=True)

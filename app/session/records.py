@@ -11,6 +11,7 @@ import csv
 import dataclasses
 import io
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,7 @@ from facerecon.fitting.autolandmarks import Detection
 from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, texture, texture_uv
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
 from facerecon.fitting.expressions import PRESETS, ExpressionError, carry, shipped_expressions
-from facerecon.fitting.eyes import place_eyes
+from facerecon.fitting.eyes import Eye, place_eyes
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
 from facerecon.fitting.reconstruct import SkullContext, depth_uncertainty, fitted_map, skin_skull_check
 from facerecon.fitting.tables import VALIDATION_ONLY
@@ -313,11 +314,12 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
 def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | None = None,
                          timings: dict[str, float] | None = None,
                          expressions: dict[str, dict[str, float]] | None = None,
-                         colours: Colours | None = None) -> dict[str, Any]:  # fmt: skip
+                         look: Look | None = None) -> dict[str, Any]:  # fmt: skip
     """What `facerecon reconstruct` writes: the head as PLY and OBJ, the skull landmarks (all of them, with
     confidences, and the guides when automatic), the skin targets, the fit's map (``warp_state.npz``, for
-    `facerecon pose`), the coloured head (texture, ``.mtl``, ``reconstruction.glb`` with every preset as a morph
-    target), the head with each of `expressions` (name -> shape weights), and ``reconstruction.json`` last."""
+    `facerecon pose`), the coloured head (`look`, default :func:`head_look`: texture, ``.mtl``, eyes,
+    ``reconstruction.glb`` with every preset as a morph target), the head with each of `expressions` (name ->
+    shape weights), and ``reconstruction.json`` last."""
     out.mkdir(parents=True, exist_ok=True)
     result, template, table = case.reconstruction, case.template, case.table
     t = case.table_choice
@@ -353,8 +355,7 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     warp, linear = write_warp_state(result, out)
     files[WARP_STATE] = "the fit's last warp and the similarity's scale and rotation (what `facerecon pose` needs)"
     files.update(write_textured(result.mesh, warp, linear, result.aligned_template.vertices, template,
-                                colours or DEFAULT_COLOURS, out, comments, result.skull_landmarks,
-                                result.extra["head_frame"]))  # fmt: skip
+                                look or head_look(case), out, comments))  # fmt: skip
     if expressions:
         made = write_expressions(result.mesh, warp, linear, result.aligned_template.vertices, expressions, out,
                                  comments, template.region, case.skull_context(), template)  # fmt: skip
@@ -391,17 +392,36 @@ def _png_text(text: dict[str, str]):
 
 
 
-def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, template,
-                   colours: Colours, out: Path, comments: list[str], skull_landmarks: LandmarkSet,
-                   head_frame: dict[str, Any]) -> dict[str, str]:  # fmt: skip
+@dataclass
+class Look:
+    """How the fitted head looks: its colours, the texture they make on the template's UVs, and the eyes."""
+
+    colours: Colours
+    image: np.ndarray  # (H, W, 3) uint8, for texture_uv
+    eyes: list[Eye]
+    eye_notes: list[str]
+
+
+def head_look(case: Case, colours: Colours | None = None) -> Look:
+    """The texture of `colours` (default DEFAULT_COLOURS) and the eyes this case's skull places."""
+    colours = colours or DEFAULT_COLOURS
+    result = case.reconstruction
+    frame = {k: np.asarray(v, float) for k, v in result.extra["head_frame"].items()}
+    eyes, notes = place_eyes(result.skull_landmarks, frame["left"], frame["anterior"], frame["superior"],
+                             colours.iris)  # fmt: skip
+    return Look(colours, texture(case.template, colours), eyes, notes)
+
+
+def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, template, look: Look,
+                   out: Path, comments: list[str]) -> dict[str, str]:  # fmt: skip
     """The head in colour: ``reconstruction_texture.png`` (skin, lips, brows on the template's UVs) with
     ``reconstruction.mtl`` for the OBJ, the eyeballs in the skull's orbits (``eyes.ply``, :mod:`.eyes`), and
     ``reconstruction.glb`` (the textured head, node "skin", every expression preset but neutral as a named morph
     target, carried as :func:`write_expressions` does; nodes "eye_L", "eye_R")."""
-    image = texture(template, colours)
+    colours, eyes, notes = look.colours, look.eyes, look.eye_notes
     png = io.BytesIO()
-    Image.fromarray(image).save(png, format="PNG", pnginfo=_png_text({"Software": "facerecon reconstruct",
-                                                                      "Source": "; ".join(comments)}))  # fmt: skip
+    Image.fromarray(look.image).save(png, format="PNG", pnginfo=_png_text({"Software": "facerecon reconstruct",
+                                                                           "Source": "; ".join(comments)}))  # fmt: skip
     atomic_write_bytes(out / "reconstruction_texture.png", [png.getvalue()])
     mtl = ["# facerecon reconstruction material", "newmtl skin", "Ka 0 0 0", "Kd 1 1 1", "Ks 0.05 0.05 0.05",
            "Ns 20", "d 1", "illum 2", "map_Kd reconstruction_texture.png"]  # fmt: skip
@@ -409,18 +429,17 @@ def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned:
     ex = shipped_expressions(len(mesh.vertices))
     targets = {n: carry(warp, linear, aligned, ex.displacement(ex.shape_weights(n)), mesh.faces)
                for n in PRESETS if n != "neutral"}  # fmt: skip
-    frame = {k: np.asarray(v, float) for k, v in head_frame.items()}
-    eyes, notes = place_eyes(skull_landmarks, frame["left"], frame["anterior"], frame["superior"], colours.iris)
     files: dict[str, str] = {}
     if eyes:
+        offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
         both = Mesh(np.vstack([e.mesh.vertices for e in eyes]),
-                    np.vstack([e.mesh.faces + sum(len(x.mesh.vertices) for x in eyes[:k]) for k, e in enumerate(eyes)]))
+                    np.vstack([e.mesh.faces + offsets[k] for k, e in enumerate(eyes)]))  # fmt: skip
         write_ply(both, out / "eyes.ply", comments=[*comments, "eyeballs: Stephan et al. 2009 placement, 16 mm "
                                                      "projection"], vertex_colors=np.vstack([e.colours for e in eyes]))
         files["eyes.ply"] = ("the eyeballs in this skull's orbits (" + ", ".join(e.side for e in eyes) + "), LPS mm, "
                              "vertex colours" + "".join(f"; {n}" for n in notes))  # fmt: skip
     gl_eyes = [GltfMesh(f"eye_{e.side}", e.mesh, colour=(1.0, 1.0, 1.0), vertex_colours=e.colours) for e in eyes]
-    write_glb(out / "reconstruction.glb", [GltfMesh("skin", mesh, texture_uv(template), template.face_uv, image,
+    write_glb(out / "reconstruction.glb", [GltfMesh("skin", mesh, texture_uv(template), template.face_uv, look.image,
                                                     targets=targets), *gl_eyes],
               centre=mesh.vertices.mean(0),
               extras={"comments": comments, "frame": "glTF: +Y = superior, +Z = anterior, metres, about the head's "
