@@ -318,6 +318,8 @@ def reconstruct(
         if len(pts.names):
             n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
             q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
+    timings["extra_points"] = time.perf_counter() - t
+    t = time.perf_counter()
     face_info: dict[str, Any] = {"model": "none"}
     vertices = template.mesh.vertices
     if options.face_model == "ict":
@@ -327,10 +329,11 @@ def reconstruct(
         face = fit_face_model(model, template.mesh, ray_skull, np.vstack([normals, n_e]), np.vstack([q, q_e]), sim,
                               names=ray_names, groups=["landmarks"] * len(ids) + ["extra"] * len(q_e))  # fmt: skip
         sim, shape = face.similarity, model.shape(face.weights)
-        p, p_skin_only = (moved_points(template.mesh, pts, shape) for pts in (p, p_skin_only))
+        p, p_skin_only = (moved_points(template.mesh, x, shape) for x in (p, p_skin_only))
         vertices = vertices + shape
         face_info = {**face.info, "weights": face.weights.round(4).tolist()}
     timings["face_model"] = time.perf_counter() - t
+    t = time.perf_counter()
     base = Mesh(sim(vertices), template.mesh.faces)
     p, p_skin_only = sim(p), sim(p_skin_only)
     warp = ThinPlateWarp(p, q, names=ids)
