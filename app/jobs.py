@@ -29,7 +29,9 @@ from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 PREVIEW = {"preview.png": "front and left renders: skull inside translucent skin"}
 LANDMARKS_PICTURE = {"landmarks.png": "labelled front and side views of the skull in the head's own frame, "
                                       "coloured by confidence"}  # fmt: skip
-RECONSTRUCTION_READ = ("reconstruction.ply", "reconstruction.json", "skull_landmarks.mrk.json")  # by evaluate
+# Read by evaluate (the texture and the eyes for the report's picture of the head in colour).
+RECONSTRUCTION_READ = ("reconstruction.ply", "reconstruction.json", "skull_landmarks.mrk.json",
+                       "reconstruction_texture.png", "eyes.ply")
 RECON_PREVIEW = {"preview.png": "front and left: reconstruction over the skull, and over the true skin"}
 
 

@@ -14,13 +14,15 @@ from typing import Any
 import numpy as np
 
 from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
+from facerecon.fitting.colour import texture_uv
 from facerecon.fitting.evaluate import COLOUR_LIMIT_MM, REGIONS, SIGN_NOTE, WITHIN_MM, Evaluation, error_colours
 from facerecon.fitting.frame import HeadFrame, head_frame
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
-from facerecon.render import BONE_RGB, SKIN_RGB, centre_radius, panels, png_bytes, set_view, to_pyvista
+from facerecon.fitting.template import load_template
+from facerecon.render import BONE_RGB, SKIN_RGB, centre_radius, panels, png_bytes, set_view, textured, to_pyvista
 from facerecon.report.pdf import ReportContent, write_pdf
 from facerecon.volume.files import atomic_write_bytes
-from facerecon.volume.mesh import Mesh, read_ply_vertex_property
+from facerecon.volume.mesh import Mesh, read_ply, read_ply_vertex_property
 
 TRUTH_RGB = (0.35, 0.55, 0.95)
 RECON_HEX, TRUTH_HEX = "#d9822b", "#2f6fdb"
@@ -78,6 +80,48 @@ def _three_views(recon: Mesh, rgb: np.ndarray, window_size) -> bytes:
             plotter.add_text(view, font_size=9, color="white")
             set_view(plotter, centre, radius * 0.8, view)
         return png_bytes(plotter.screenshot(return_img=True))
+
+
+def render_face(recon: Mesh, texture: tuple[np.ndarray, np.ndarray, np.ndarray],
+                eyes: list[tuple[Mesh, np.ndarray]], window_size=(960, 400)) -> bytes:  # fmt: skip
+    """Front, left and oblique: the head with its texture ((uv, face_uv, image)) and its eyes (mesh, RGB)."""
+    with panels((1, 3), window_size) as plotter:
+        skin, tex = textured(recon, *texture)
+        eye_meshes = []
+        for mesh, rgb in eyes:
+            poly = to_pyvista(mesh, normals=False)
+            poly.point_data["RGB"] = rgb
+            eye_meshes.append(poly)
+        centre, radius = centre_radius(recon)
+        for col, view in enumerate(("front", "left", "oblique")):
+            plotter.subplot(0, col)
+            plotter.set_background("#f4f1ec")
+            plotter.add_mesh(skin, texture=tex, smooth_shading=True, specular=0.1)
+            for poly in eye_meshes:
+                plotter.add_mesh(poly, scalars="RGB", rgb=True, smooth_shading=True, specular=0.3)
+            set_view(plotter, centre, radius * 0.8, view)
+        return png_bytes(plotter.screenshot(return_img=True))
+
+
+def face_picture(folder: Path, recon: Mesh, record: dict) -> tuple[bytes | None, str]:
+    """The head in the colours and with the eyes its reconstruction folder keeps (``reconstruction_texture.png``,
+    ``eyes.ply``), with a note on them; (None, "") for a folder made before colours were written."""
+    tex_path = folder / "reconstruction_texture.png"
+    if not tex_path.is_file():
+        return None, ""
+    from PIL import Image
+
+    template = load_template()
+    image = np.asarray(Image.open(tex_path).convert("RGB"))
+    eyes = []
+    if (folder / "eyes.ply").is_file():
+        eye_mesh = read_ply(folder / "eyes.ply")
+        rgb = np.column_stack([read_ply_vertex_property(folder / "eyes.ply", c) for c in ("red", "green", "blue")])
+        eyes.append((eye_mesh, rgb.astype(np.uint8)))
+    note = (f"{record.get('outputs', {}).get('reconstruction_texture.png', 'colours of the reconstruction')}; "
+            + (f"eyes: {record['outputs']['eyes.ply']}" if eyes and "eyes.ply" in record.get("outputs", {})
+               else "no eyes"))  # fmt: skip
+    return render_face(recon, (texture_uv(template), template.face_uv, image), eyes), _e(note)
 
 
 def render_superimposition(recon: Mesh, truth_skin: Mesh, skull: Mesh, window_size=(960, 520)) -> bytes:
@@ -433,6 +477,7 @@ the reconstruction misses.""",
         superimposition="Skin colour: reconstruction (50 % opaque); blue: true skin from the CT (35 % opaque); "
         "ivory: skull.",
         sup=render_superimposition(recon, truth_skin, skull),
+        **dict(zip(("face", "face_note"), face_picture(folder, recon, record), strict=True)),
         profile=profile_svg(recon, truth_skin, frame, metrics.get("face_region", {}).get("bounds_mm")),
         profile_note="Both surfaces cut by the mid-sagittal plane of the head frame (through the nasion, normal to "
         "the left axis); coordinates in mm about the nasion.",
@@ -472,6 +517,9 @@ the skull landmarks. All distances in mm.</p>
 
 <h2>What limits this result</h2>
 <p>{p.limits}</p>
+
+{"<h2>The reconstructed face</h2>" + _img(p.face, "the reconstructed head in its colours: front, left, oblique")
+ + f'<p class="note">{p.face_note}</p>' if p.face else ""}
 
 <h2>Heat map of the signed distance</h2>
 {_img(p.heat, "reconstruction coloured by signed distance: front, left, oblique")}

@@ -60,6 +60,8 @@ class ReportContent:
     uncertainty: bytes | None = None  # the SD map (front, left, oblique), when the table gives SDs
     uncertainty_bar: str = ""
     uncertainty_note: str = ""
+    face: bytes | None = None  # the head in its colours with its eyes (front, left, oblique), when the folder has them
+    face_note: str = ""
 
 
 def write_pdf(path: str | Path, content: ReportContent, *, timeout_s: float = 120.0) -> Path:
@@ -115,6 +117,8 @@ the skull landmarks. All distances in mm.</p>
 {c.truth_headline}</span> within ±2.5 mm{c.truth_figures}</td></tr></table>
 <p>{c.explain}</p>
 <h2>What limits this result</h2><p>{c.limits}</p>
+{"<h2>The reconstructed face</h2>" + png("face.png", c.face, PAGE_WIDTH_PX) + f'<p class="note">{c.face_note}</p>'
+ if c.face else ""}
 <h2>Heat map of the signed distance</h2>
 {png("heat.png", c.heat, PAGE_WIDTH_PX)}<br>{svg("bar.png", c.bar, PAGE_WIDTH_PX)}
 <h2>Uncertainty from the tissue-depth table</h2>

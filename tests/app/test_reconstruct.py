@@ -253,6 +253,8 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["validation_only"] == VALIDATION_ONLY
     assert "VALIDATION ONLY" in (out / "report.html").read_text()
+    # The report shows the head in the colours and with the eyes the folder keeps.
+    assert 'alt="the reconstructed head in its colours' in (out / "report.html").read_text()
     # The decomposition's table side is the ordinary fit with the same landmarks, guides and choices (the
     # `cli_run` folder: Rhine & Moore F normal, the face prior), evaluated the same way; perfect depths beat it on
     # the face (measured 26.4 % -> 52.9 % with the prior; 23.1 -> 61.4 % without) and in every region but the
