@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Render every expression preset on a reconstruction, frontal and oblique, into one PNG (``docs/expressions/``).
+"""Render every expression preset on a reconstruction in its colours, frontal and oblique, into one PNG
+(``docs/expressions/``).
 
 Usage::
 
@@ -7,7 +8,8 @@ Usage::
         --landmarks resources/samples/vhf/skull_landmarks.mrk.json --guides resources/samples/vhf/guides.json
     python scripts/render_expressions.py /tmp/recon docs/expressions/presets_sample.png
 
-The shapes are carried by the folder's own fit (``warp_state.npz``), as `facerecon pose` does.
+The shapes are carried by the folder's own fit (``warp_state.npz``), as `facerecon pose` does; the texture and
+the eyes are the folder's (``reconstruction_texture.png``, ``eyes.ply``). The eyes stay as they are.
 """
 
 from __future__ import annotations
@@ -16,10 +18,15 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+from PIL import Image
+
+from facerecon.fitting.colour import texture_uv
 from facerecon.fitting.expressions import PRESETS, carry, shipped_expressions
-from facerecon.render import centre_radius, panels, set_view, to_pyvista, write_png
+from facerecon.fitting.template import load_template
+from facerecon.render import centre_radius, panels, set_view, textured, to_pyvista, write_png
 from facerecon.session.records import read_warp_state
-from facerecon.volume.mesh import Mesh, read_ply
+from facerecon.volume.mesh import Mesh, read_ply, read_ply_vertex_property
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,14 +38,25 @@ def main(argv: list[str] | None = None) -> int:
     warp, linear, aligned = read_warp_state(args.folder)
     ex = shipped_expressions(len(head.vertices))
     record = json.loads((args.folder / "reconstruction.json").read_text())
+    template = load_template()
+    image = np.asarray(Image.open(args.folder / "reconstruction_texture.png").convert("RGB"))
+    eyes = []
+    if (args.folder / "eyes.ply").is_file():
+        eyes = [to_pyvista(read_ply(args.folder / "eyes.ply"), normals=False)]
+        eyes[0].point_data["RGB"] = np.column_stack([read_ply_vertex_property(args.folder / "eyes.ply", c)
+                                                     for c in ("red", "green", "blue")]).astype(np.uint8)  # fmt: skip
     centre, radius = centre_radius(head)
     with panels((2, len(PRESETS)), (220 * len(PRESETS), 470)) as pl:
         for k, name in enumerate(PRESETS):
             weights = ex.shape_weights(name)
             posed = Mesh(head.vertices + carry(warp, linear, aligned, ex.displacement(weights), head.faces), head.faces)
+            skin, tex = textured(posed, texture_uv(template), template.face_uv, image)
             for row, view in enumerate(("front", "oblique")):
                 pl.subplot(row, k)
-                pl.add_mesh(to_pyvista(posed), color="#d9b49a", smooth_shading=True, specular=0.2)
+                pl.set_background("#f4f1ec")
+                pl.add_mesh(skin, texture=tex, smooth_shading=True, specular=0.1)
+                for eye in eyes:
+                    pl.add_mesh(eye, scalars="RGB", rgb=True, smooth_shading=True, specular=0.3)
                 if row == 0:
                     pl.add_text(name, font_size=11, color="black")
                 set_view(pl, centre + [0.0, 0.0, -10.0], radius * 0.6, view)
