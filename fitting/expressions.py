@@ -1,6 +1,6 @@
 """Expressions on the fitted head: the template's FACS-coded blendshapes carried through the fit.
 
-The paper (Kähler et al. 2003 §6) animates the reconstructed head with a muscle model driven by the skull. Here
+The paper (Kähler et al. 2003 §4-5) animates the fitted head with its 24 warped muscles and a mass-spring skin. Here
 the expressions are the ICT Face Model's 55 scanned blendshapes (53 ARKit-named shapes, the jaw's and the lips',
 from light-stage captures of real people), coded by upstream's FACS table (`facs.csv`: AU12 lip corner puller =
 mouthSmile_L + mouthSmile_R, ...): a real person's movement rather than a simulated one. What a muscle model
