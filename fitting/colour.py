@@ -38,7 +38,7 @@ class Colours:
 
 DEFAULT_COLOURS = Colours()
 TEXTURE_SIZE = 1024  # texels per side
-EDGE_BLUR_TEXELS = 4.0  # the Gaussian's SD at the regions' edges at TEXTURE_SIZE (about 1.5 mm of skin here)
+EDGE_BLUR_TEXELS = 4.0  # the Gaussian's SD at TEXTURE_SIZE (~1 mm of skin at the lips, 0.24 mm per texel there)
 
 
 def parse_hsv(text: str, what: str) -> tuple[float, float, float]:
