@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Any
 
 from facerecon.fitting.colour import Colours, texture_uv
+from facerecon.fitting.expressions import jacobians
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
-from facerecon.fitting.template import load_template
 from facerecon.report.html import Report, write_report
 from facerecon.session import records, steps
 from facerecon.session.case import Case
@@ -23,7 +23,6 @@ from facerecon.session.folder import case_from_extract_folder, case_from_reconst
 from facerecon.session.provenance import sha256_file
 from facerecon.volume.errors import OutputError
 from facerecon.volume.files import check_writable_folder, result_set
-from facerecon.volume.mesh import read_ply
 from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 
 PREVIEW = {"preview.png": "front and left renders: skull inside translucent skin"}
@@ -197,17 +196,16 @@ def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, di
     """`facerecon pose`: the head of a `reconstruct` folder with each of `expressions` (name -> shape weights),
     carried by the fit's own map (``warp_state.npz``) without refitting; ``reconstruction_NAME.ply`` and
     ``expressions.json`` written into the folder. Returns the entries written."""
-    _, record = case_from_reconstruction_folder(folder)
-    mesh = read_ply(folder / "reconstruction.ply")
+    case, record = case_from_reconstruction_folder(folder)
+    mesh, template = case.reconstruction.mesh, case.template
     warp, linear, aligned = records.read_warp_state(folder)
-    template = load_template()
     comments = [f"facerecon pose of {record['input']['path']}", f"input sha256 {record['input']['sha256']}",
                 f"reconstruction.ply sha256 {sha256_file(folder / 'reconstruction.ply')}",
                 f"template {template.info.get('version')}"]  # fmt: skip
     files = {f"reconstruction_{n}.ply" for n in expressions} | {records.EXPRESSIONS_RECORD}
     with result_set(folder, replaces=files, reads=(records.EXPRESSIONS_RECORD,)) as staged:
-        return records.write_expressions(mesh, warp, linear, aligned, expressions, staged, comments,
-                                         template.region, None, template)  # fmt: skip
+        return records.write_expressions(mesh, jacobians(warp, linear, aligned, mesh.faces), expressions, staged,
+                                         comments, template, None)  # fmt: skip
 
 
 def open_reconstruction(folder: Path, *, truth: Path | None = None) -> tuple[Case, dict[str, Any]]:

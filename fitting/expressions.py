@@ -37,8 +37,8 @@ from facerecon.volume.errors import FaceReconError
 from .template import lps_document, require_files
 from .warp import ThinPlateWarp
 
-__all__ = ["PRESETS", "Expressions", "ExpressionError", "carry", "load_expressions", "parse_weights",
-           "shipped_expressions"]  # fmt: skip
+__all__ = ["PRESETS", "Expressions", "ExpressionError", "carried", "carry", "jacobians", "load_expressions",
+           "parse_weights", "shipped_expressions"]  # fmt: skip
 
 #: The presets by their action units (weight 1: the shape's full extent as captured). AU23 (lip tightener) has
 #: no shape in the model; anger takes its nearest, AU24 (lip pressor). Surprise's jaw drop is AU27 at 0.4 (the
@@ -150,15 +150,16 @@ def shipped_expressions(n_vertices: int) -> Expressions:
     return load_expressions(n_vertices)
 
 
-def carry(warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, displacement: np.ndarray,
-          faces: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
-    """The template-frame `displacement` (V, 3) carried onto the fitted head: mapped by `linear` (the similarity's
-    scale times rotation, template frame -> CT) and then by the warp's Jacobian at the `aligned` template's
-    vertices (V, 3), the points the warp took to the fitted head. With the mesh's `faces`, the Jacobians are
-    averaged over each vertex's neighbourhood (JACOBIAN_SMOOTHING rounds over the one-ring, about 1 cm): the warp
-    bends sharply where targets crowd (the lips over the teeth), and a centimetre-long move such as the jaw's
-    drop would be torn by a Jacobian that changes across the lip. A constant Jacobian stays what it is, so an
-    affine fit still carries exactly."""
+def jacobians(warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray,
+              faces: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """Per vertex (V, 3, 3), the map that carries a template-frame displacement onto the fitted head: `linear`
+    (the similarity's scale times rotation, template frame -> CT), then the warp's Jacobian at the `aligned`
+    template's vertices (V, 3), the points the warp took to the fitted head. With the mesh's `faces`, the warp's
+    Jacobians are averaged over each vertex's neighbourhood (JACOBIAN_SMOOTHING rounds over the one-ring, about
+    1 cm): the warp bends sharply where targets crowd (the lips over the teeth), and a centimetre-long move such
+    as the jaw's drop would be torn by a Jacobian that changes across the lip. A constant Jacobian stays what it
+    is, so an affine fit still carries exactly. Made once per fit, they carry any number of shapes
+    (:func:`carried`)."""
     jac = warp.jacobian(aligned).reshape(-1, 9)
     if faces is not None:
         f = np.asarray(faces)
@@ -170,4 +171,16 @@ def carry(warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, displace
         mean = sparse.diags(1.0 / np.asarray(adj.sum(1)).ravel()) @ adj
         for _ in range(JACOBIAN_SMOOTHING):
             jac = mean @ jac
-    return np.einsum("vab,vb->va", jac.reshape(-1, 3, 3), displacement @ np.asarray(linear).T)
+    return jac.reshape(-1, 3, 3) @ np.asarray(linear)
+
+
+def carried(maps: np.ndarray, displacement: np.ndarray) -> np.ndarray:
+    """The template-frame `displacement` (V, 3) on the fitted head, by the per-vertex `maps` of
+    :func:`jacobians`."""
+    return np.einsum("vab,vb->va", maps, displacement)
+
+
+def carry(warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, displacement: np.ndarray,
+          faces: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """One displacement carried onto the fitted head (:func:`jacobians`, then :func:`carried`)."""
+    return carried(jacobians(warp, linear, aligned, faces), displacement)

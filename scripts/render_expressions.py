@@ -22,11 +22,11 @@ import numpy as np
 from PIL import Image
 
 from facerecon.fitting.colour import texture_uv
-from facerecon.fitting.expressions import PRESETS, carry, shipped_expressions
+from facerecon.fitting.expressions import PRESETS, carried, jacobians, shipped_expressions
 from facerecon.fitting.template import load_template
-from facerecon.render import centre_radius, panels, set_view, textured, to_pyvista, write_png
+from facerecon.render import add_meshes, centre_radius, head_meshes, panels, set_view, write_png
 from facerecon.session.records import read_warp_state
-from facerecon.volume.mesh import Mesh, read_ply, read_ply_vertex_property
+from facerecon.volume.mesh import Mesh, read_ply, read_ply_colours
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,23 +40,18 @@ def main(argv: list[str] | None = None) -> int:
     record = json.loads((args.folder / "reconstruction.json").read_text())
     template = load_template()
     image = np.asarray(Image.open(args.folder / "reconstruction_texture.png").convert("RGB"))
-    eyes = []
-    if (args.folder / "eyes.ply").is_file():
-        eyes = [to_pyvista(read_ply(args.folder / "eyes.ply"), normals=False)]
-        eyes[0].point_data["RGB"] = np.column_stack([read_ply_vertex_property(args.folder / "eyes.ply", c)
-                                                     for c in ("red", "green", "blue")]).astype(np.uint8)  # fmt: skip
+    eyes_ply = args.folder / "eyes.ply"
+    eyes = [(read_ply(eyes_ply), read_ply_colours(eyes_ply))] if eyes_ply.is_file() else []
+    maps = jacobians(warp, linear, aligned, head.faces)
     centre, radius = centre_radius(head)
     with panels((2, len(PRESETS)), (220 * len(PRESETS), 470)) as pl:
         for k, name in enumerate(PRESETS):
-            weights = ex.shape_weights(name)
-            posed = Mesh(head.vertices + carry(warp, linear, aligned, ex.displacement(weights), head.faces), head.faces)
-            skin, tex = textured(posed, texture_uv(template), template.face_uv, image)
+            posed = Mesh(head.vertices + carried(maps, ex.displacement(ex.shape_weights(name))), head.faces)
+            meshes = head_meshes(posed, (texture_uv(template), template.face_uv, image), eyes)
             for row, view in enumerate(("front", "oblique")):
                 pl.subplot(row, k)
                 pl.set_background("#f4f1ec")
-                pl.add_mesh(skin, texture=tex, smooth_shading=True, specular=0.1)
-                for eye in eyes:
-                    pl.add_mesh(eye, scalars="RGB", rgb=True, smooth_shading=True, specular=0.3)
+                add_meshes(pl, meshes)
                 if row == 0:
                     pl.add_text(name, font_size=11, color="black")
                 set_view(pl, centre + [0.0, 0.0, -10.0], radius * 0.6, view)

@@ -9,7 +9,6 @@ displacements) carry names in ``mesh.extras.targetNames``, as Blender, three.js 
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,14 +26,14 @@ _LPS_TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]) / 
 @dataclass
 class GltfMesh:
     """One named mesh: LPS mm vertices, triangles, optional per-corner UVs (``face_uv`` indexes ``uv``), an
-    optional RGB texture (uint8 image, row 0 at v = 1), per-vertex colours or a flat colour, and morph targets
+    optional texture (a PNG, row 0 at v = 1), per-vertex colours or a flat colour, and morph targets
     (name -> (V, 3) mm)."""
 
     name: str
     mesh: Mesh
     uv: np.ndarray | None = None
     face_uv: np.ndarray | None = None
-    texture: np.ndarray | None = None
+    texture_png: bytes | None = None
     colour: tuple[float, float, float] = (0.8, 0.8, 0.8)
     targets: dict[str, np.ndarray] = field(default_factory=dict)
     vertex_colours: np.ndarray | None = None  # (V, 3) uint8 RGB, multiplied with the colour
@@ -56,19 +55,21 @@ def write_glb(path: str | Path, meshes: list[GltfMesh], *, centre: np.ndarray, e
     """Write `meshes` as one glb scene (atomically: a temporary file, then renamed); `extras` (provenance) goes
     into the asset's extras."""
     import pygltflib as g
-    from PIL import Image
 
     blob = bytearray()
     views: list[g.BufferView] = []
     accessors: list[g.Accessor] = []
 
-    def add(data: np.ndarray, kind: str, component: int, target: int | None, minmax: bool = False) -> int:
-        raw = np.ascontiguousarray(data).tobytes()
-        while len(blob) % 4:
+    def view(raw: bytes, target: int | None = None) -> int:
+        while len(blob) % 4:  # glTF aligns each view on 4 bytes
             blob.append(0)
         views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(raw), target=target))
         blob.extend(raw)
-        acc = g.Accessor(bufferView=len(views) - 1, componentType=component, count=len(data), type=kind)
+        return len(views) - 1
+
+    def add(data: np.ndarray, kind: str, component: int, target: int | None, minmax: bool = False) -> int:
+        acc = g.Accessor(bufferView=view(np.ascontiguousarray(data).tobytes(), target), componentType=component,
+                         count=len(data), type=kind)  # fmt: skip
         if minmax:
             acc.min, acc.max = data.min(0).tolist(), data.max(0).tolist()
         accessors.append(acc)
@@ -85,18 +86,11 @@ def write_glb(path: str | Path, meshes: list[GltfMesh], *, centre: np.ndarray, e
             attrs.COLOR_0 = add((np.asarray(m.vertex_colours)[keep] / 255.0).astype(np.float32), g.VEC3, g.FLOAT,
                                 g.ARRAY_BUFFER)  # fmt: skip
         pbr = g.PbrMetallicRoughness(baseColorFactor=[*m.colour, 1.0], metallicFactor=0.0, roughnessFactor=0.7)
-        if uv is not None and m.texture is not None:
+        if uv is not None and m.texture_png is not None:
             # glTF's v runs down the image: v' = 1 - v.
             attrs.TEXCOORD_0 = add(np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]).astype(np.float32), g.VEC2, g.FLOAT,
                                    g.ARRAY_BUFFER)  # fmt: skip
-            png = io.BytesIO()
-            Image.fromarray(m.texture).save(png, format="PNG")
-            raw = png.getvalue()
-            while len(blob) % 4:
-                blob.append(0)
-            views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(raw)))
-            blob.extend(raw)
-            images.append(g.Image(bufferView=len(views) - 1, mimeType="image/png", name=f"{m.name}_texture"))
+            images.append(g.Image(bufferView=view(m.texture_png), mimeType="image/png", name=f"{m.name}_texture"))
             textures.append(g.Texture(source=len(images) - 1))
             pbr.baseColorTexture = g.TextureInfo(index=len(textures) - 1)
             pbr.baseColorFactor = [1.0, 1.0, 1.0, 1.0]

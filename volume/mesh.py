@@ -169,6 +169,14 @@ def read_ply_vertex_property(path: str | Path, name: str) -> np.ndarray | None:
     return None if name not in columns else np.asarray(columns[name], dtype=float)
 
 
+def read_ply_colours(path: str | Path) -> np.ndarray | None:
+    """A PLY's per-vertex ``red green blue`` as (V, 3) uint8, or None when it has none."""
+    columns, _ = _read_ply(Path(path))
+    if not {"red", "green", "blue"} <= set(columns):
+        return None
+    return np.column_stack([columns[c] for c in ("red", "green", "blue")]).astype(np.uint8)
+
+
 def _read_ply(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The vertex properties (name -> column) and the triangles of a PLY."""
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -132,6 +133,31 @@ def textured(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, image: np.ndarray)
     return poly, pv.Texture(np.ascontiguousarray(image))  # pyvista takes row 0 as the top (v = 1)
 
 
+def head_meshes(recon: Mesh, texture: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                eyes: list[tuple[Mesh, np.ndarray]] = ()) -> list[tuple[Any, Any, float]]:  # fmt: skip
+    """The head for :func:`add_meshes`: in skin colour, or with `texture` ((uv, face_uv, image)); and the `eyes`
+    ((mesh, RGB per vertex))."""
+    meshes = [(*textured(recon, *texture), 1.0)] if texture is not None else [(to_pyvista(recon, normals=False),
+                                                                                 SKIN_RGB, 1.0)]  # fmt: skip
+    for mesh, rgb in eyes:
+        eye = to_pyvista(mesh, normals=False)
+        eye.point_data["RGB"] = rgb
+        meshes.append((eye, "RGB", 1.0))
+    return meshes
+
+
+def add_meshes(plotter, meshes: list[tuple[Any, Any, float]]) -> None:
+    """Add (mesh, colour, opacity) triples: colour an RGB tuple, a point-data name of per-vertex RGB, or a
+    texture."""
+    for mesh, colour, opacity in meshes:
+        if isinstance(colour, str):
+            plotter.add_mesh(mesh, scalars=colour, rgb=True, smooth_shading=True, specular=0.3)
+        elif isinstance(colour, tuple):
+            plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
+        else:
+            plotter.add_mesh(mesh, texture=colour, smooth_shading=True, specular=0.1)
+
+
 def render_reconstruction(
     recon: Mesh, skull: Mesh, true_skin: Mesh | None, path: str | Path, *, title: str = "", window_size=(1400, 1300),
     provenance: dict[str, str] | None = None, texture: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
@@ -144,13 +170,7 @@ def render_reconstruction(
         recon_pv, skull_pv = to_pyvista(recon, normals=False), to_pyvista(skull, normals=False)
         truth_pv = to_pyvista(true_skin, normals=False) if true_skin is not None else None
         centre, radius = centre_radius(recon)
-        coloured = [(recon_pv, SKIN_RGB, 1.0)]
-        if texture is not None:
-            coloured = [(*textured(recon, *texture), 1.0)]
-        for mesh, rgb in eyes:
-            eye = to_pyvista(mesh, normals=False)
-            eye.point_data["RGB"] = rgb
-            coloured.append((eye, "RGB", 1.0))
+        coloured = head_meshes(recon, texture, eyes)
         views = [
             ((0, 0), "front", "reconstruction", coloured),
             ((0, 1), "left", "reconstruction", coloured),
@@ -162,13 +182,7 @@ def render_reconstruction(
         for (r, c), view, label, meshes in views:
             plotter.subplot(r, c)
             plotter.set_background("#1d232b")
-            for mesh, colour, opacity in meshes:
-                if isinstance(colour, str):  # per-vertex RGB
-                    plotter.add_mesh(mesh, scalars=colour, rgb=True, smooth_shading=True, specular=0.3)
-                elif isinstance(colour, tuple):
-                    plotter.add_mesh(mesh, color=colour, opacity=opacity, smooth_shading=True, specular=0.15)
-                else:  # a texture
-                    plotter.add_mesh(mesh, texture=colour, smooth_shading=True, specular=0.1)
+            add_meshes(plotter, meshes)
             plotter.add_text(f"{title}  {label}".strip(), font_size=10, color="white")
             set_view(plotter, centre, radius * 0.8, view)
         image = plotter.screenshot(return_img=True)

@@ -19,10 +19,20 @@ from facerecon.fitting.evaluate import COLOUR_LIMIT_MM, REGIONS, SIGN_NOTE, WITH
 from facerecon.fitting.frame import HeadFrame, head_frame
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
 from facerecon.fitting.template import load_template
-from facerecon.render import BONE_RGB, SKIN_RGB, centre_radius, panels, png_bytes, set_view, textured, to_pyvista
+from facerecon.render import (
+    BONE_RGB,
+    SKIN_RGB,
+    add_meshes,
+    centre_radius,
+    head_meshes,
+    panels,
+    png_bytes,
+    set_view,
+    to_pyvista,
+)
 from facerecon.report.pdf import ReportContent, write_pdf
 from facerecon.volume.files import atomic_write_bytes
-from facerecon.volume.mesh import Mesh, read_ply, read_ply_vertex_property
+from facerecon.volume.mesh import Mesh, read_ply, read_ply_colours, read_ply_vertex_property
 
 TRUTH_RGB = (0.35, 0.55, 0.95)
 RECON_HEX, TRUTH_HEX = "#d9822b", "#2f6fdb"
@@ -86,19 +96,12 @@ def render_face(recon: Mesh, texture: tuple[np.ndarray, np.ndarray, np.ndarray],
                 eyes: list[tuple[Mesh, np.ndarray]], window_size=(960, 400)) -> bytes:  # fmt: skip
     """Front, left and oblique: the head with its texture ((uv, face_uv, image)) and its eyes (mesh, RGB)."""
     with panels((1, 3), window_size) as plotter:
-        skin, tex = textured(recon, *texture)
-        eye_meshes = []
-        for mesh, rgb in eyes:
-            poly = to_pyvista(mesh, normals=False)
-            poly.point_data["RGB"] = rgb
-            eye_meshes.append(poly)
+        meshes = head_meshes(recon, texture, eyes)
         centre, radius = centre_radius(recon)
         for col, view in enumerate(("front", "left", "oblique")):
             plotter.subplot(0, col)
             plotter.set_background("#f4f1ec")
-            plotter.add_mesh(skin, texture=tex, smooth_shading=True, specular=0.1)
-            for poly in eye_meshes:
-                plotter.add_mesh(poly, scalars="RGB", rgb=True, smooth_shading=True, specular=0.3)
+            add_meshes(plotter, meshes)
             set_view(plotter, centre, radius * 0.8, view)
         return png_bytes(plotter.screenshot(return_img=True))
 
@@ -113,11 +116,8 @@ def face_picture(folder: Path, recon: Mesh, record: dict) -> tuple[bytes | None,
 
     template = load_template()
     image = np.asarray(Image.open(tex_path).convert("RGB"))
-    eyes = []
-    if (folder / "eyes.ply").is_file():
-        eye_mesh = read_ply(folder / "eyes.ply")
-        rgb = np.column_stack([read_ply_vertex_property(folder / "eyes.ply", c) for c in ("red", "green", "blue")])
-        eyes.append((eye_mesh, rgb.astype(np.uint8)))
+    eyes_ply = folder / "eyes.ply"
+    eyes = [(read_ply(eyes_ply), read_ply_colours(eyes_ply))] if eyes_ply.is_file() else []
     note = (f"{record.get('outputs', {}).get('reconstruction_texture.png', 'colours of the reconstruction')}; "
             + (f"eyes: {record['outputs']['eyes.ply']}" if eyes and "eyes.ply" in record.get("outputs", {})
                else "no eyes"))  # fmt: skip

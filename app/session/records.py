@@ -21,7 +21,7 @@ from PIL import Image
 from facerecon.fitting.autolandmarks import Detection
 from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, texture, texture_uv
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
-from facerecon.fitting.expressions import PRESETS, ExpressionError, carry, shipped_expressions
+from facerecon.fitting.expressions import PRESETS, ExpressionError, carried, jacobians, shipped_expressions
 from facerecon.fitting.eyes import Eye, place_eyes
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
 from facerecon.fitting.reconstruct import SkullContext, depth_uncertainty, fitted_map, skin_skull_check
@@ -354,11 +354,10 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
     warp, linear = write_warp_state(result, out)
     files[WARP_STATE] = "the fit's last warp and the similarity's scale and rotation (what `facerecon pose` needs)"
-    files.update(write_textured(result.mesh, warp, linear, result.aligned_template.vertices, template,
-                                look or head_look(case), out, comments))  # fmt: skip
+    maps = jacobians(warp, linear, result.aligned_template.vertices, result.mesh.faces)
+    files.update(write_textured(result.mesh, maps, template, look or head_look(case), out, comments))
     if expressions:
-        made = write_expressions(result.mesh, warp, linear, result.aligned_template.vertices, expressions, out,
-                                 comments, template.region, case.skull_context(), template)  # fmt: skip
+        made = write_expressions(result.mesh, maps, expressions, out, comments, template, case.skull_context())
         files.update({e["file"]: f"the fitted head with expression {n}, the vertex order of reconstruction.ply"
                       for n, e in made.items()})  # fmt: skip
         files[EXPRESSIONS_RECORD] = "the expressions made: their shapes' weights, what they moved, bone checks"
@@ -412,12 +411,12 @@ def head_look(case: Case, colours: Colours | None = None) -> Look:
     return Look(colours, texture(case.template, colours), eyes, notes)
 
 
-def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, template, look: Look,
-                   out: Path, comments: list[str]) -> dict[str, str]:  # fmt: skip
+def write_textured(mesh: Mesh, maps: np.ndarray, template, look: Look, out: Path,
+                   comments: list[str]) -> dict[str, str]:  # fmt: skip
     """The head in colour: ``reconstruction_texture.png`` (skin, lips, brows on the template's UVs) with
     ``reconstruction.mtl`` for the OBJ, the eyeballs in the skull's orbits (``eyes.ply``, :mod:`.eyes`), and
     ``reconstruction.glb`` (the textured head, node "skin", every expression preset but neutral as a named morph
-    target, carried as :func:`write_expressions` does; nodes "eye_L", "eye_R")."""
+    target, carried by the fit's `maps` as :func:`write_expressions` does; nodes "eye_L", "eye_R")."""
     colours, eyes, notes = look.colours, look.eyes, look.eye_notes
     png = io.BytesIO()
     Image.fromarray(look.image).save(png, format="PNG", pnginfo=_png_text({"Software": "facerecon reconstruct",
@@ -427,8 +426,7 @@ def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned:
            "Ns 20", "d 1", "illum 2", "map_Kd reconstruction_texture.png"]  # fmt: skip
     atomic_write_bytes(out / "reconstruction.mtl", [("\n".join(mtl) + "\n").encode()])
     ex = shipped_expressions(len(mesh.vertices))
-    targets = {n: carry(warp, linear, aligned, ex.displacement(ex.shape_weights(n)), mesh.faces)
-               for n in PRESETS if n != "neutral"}  # fmt: skip
+    targets = {n: carried(maps, ex.displacement(ex.shape_weights(n))) for n in PRESETS if n != "neutral"}
     files: dict[str, str] = {}
     if eyes:
         offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
@@ -439,8 +437,8 @@ def write_textured(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned:
         files["eyes.ply"] = ("the eyeballs in this skull's orbits (" + ", ".join(e.side for e in eyes) + "), LPS mm, "
                              "vertex colours" + "".join(f"; {n}" for n in notes))  # fmt: skip
     gl_eyes = [GltfMesh(f"eye_{e.side}", e.mesh, colour=(1.0, 1.0, 1.0), vertex_colours=e.colours) for e in eyes]
-    write_glb(out / "reconstruction.glb", [GltfMesh("skin", mesh, texture_uv(template), template.face_uv, look.image,
-                                                    targets=targets), *gl_eyes],
+    write_glb(out / "reconstruction.glb", [GltfMesh("skin", mesh, texture_uv(template), template.face_uv,
+                                                    png.getvalue(), targets=targets), *gl_eyes],
               centre=mesh.vertices.mean(0),
               extras={"comments": comments, "frame": "glTF: +Y = superior, +Z = anterior, metres, about the head's "
                       "centre (LPS mm at the head's centre: " + ", ".join(f"{x:.2f}" for x in mesh.vertices.mean(0))
@@ -468,22 +466,23 @@ def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray
         return warp, st["linear"], st["aligned_template"]
 
 
-def write_expressions(mesh: Mesh, warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray,
-                      expressions: dict[str, dict[str, float]], out: Path, comments: list[str], region: np.ndarray,
-                      ctx: SkullContext | None, template) -> dict[str, dict[str, Any]]:  # fmt: skip
-    """``reconstruction_NAME.ply`` for each expression (name -> shape weights) and ``expressions.json`` (merged
-    with the one `out` has); returns the entries written."""
+def write_expressions(mesh: Mesh, maps: np.ndarray, expressions: dict[str, dict[str, float]], out: Path,
+                      comments: list[str], template,
+                      ctx: SkullContext | None) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """``reconstruction_NAME.ply`` for each expression (name -> shape weights, carried by the fit's `maps`, see
+    :func:`.expressions.jacobians`) and ``expressions.json`` (merged with the one `out` has); with the skull
+    (`ctx`), each is checked for skin inside the bone. Returns the entries written."""
     ex = shipped_expressions(len(mesh.vertices))
     path = out / EXPRESSIONS_RECORD
     record = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
     made: dict[str, dict[str, Any]] = {}
     for name, weights in expressions.items():
-        moved = carry(warp, linear, aligned, ex.displacement(weights), mesh.faces)
+        moved = carried(maps, ex.displacement(weights))
         posed = Mesh(mesh.vertices + moved, mesh.faces)
         file = f"reconstruction_{name}.ply"
         spec = ", ".join(f"{s}={w:g}" for s, w in weights.items()) or "none"
         write_ply(posed, out / file, comments=[*comments, f"expression {name}: {spec}", f"expressions {ex.version}"],
-                  vertex_scalars={"region": region.astype(np.float32)})  # fmt: skip
+                  vertex_scalars={"region": template.region.astype(np.float32)})  # fmt: skip
         entry: dict[str, Any] = {"file": file, "shape_weights": weights, "expressions_version": ex.version,
                                  "carried": "by the fit's Jacobian (deformation transfer), averaged over ~1 cm",
                                  "max_moved_mm": round(float(np.linalg.norm(moved, axis=1).max()), 2),
