@@ -8,12 +8,6 @@ import numpy as np
 import pytest
 
 from facerecon.fitting.colour import DEFAULT_COLOURS, ColourError, Colours, parse_hsv, texture, texture_uv
-from facerecon.fitting.template import load_template
-
-
-@pytest.fixture(scope="module")
-def template():
-    return load_template()
 
 
 def _texels(template, region: str, size: int) -> np.ndarray:

@@ -10,18 +10,12 @@ from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
 from facerecon.fitting.reconstruct import ReconstructOptions, SkullContext, fitted_map, reconstruct
 from facerecon.fitting.tables import load_table
-from facerecon.fitting.template import load_template
 from facerecon.fitting.warp import ThinPlateWarp
 from facerecon.resources import resource_path
 from facerecon.volume.io import load_volume
 from facerecon.volume.surfaces import extract_surfaces
 
 SAMPLE = resource_path("samples", "vhf")
-
-
-@pytest.fixture(scope="module")
-def template():
-    return load_template()
 
 
 @pytest.fixture(scope="module")

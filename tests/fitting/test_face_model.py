@@ -9,14 +9,8 @@ import pytest
 
 from facerecon.fitting.face_model import FaceModelError, fit_face_model, load_face_model, shipped_face_model
 from facerecon.fitting.geometry import ClosestPoint
-from facerecon.fitting.template import load_template
 from facerecon.volume.affine import Similarity
 from facerecon.volume.mesh import Mesh
-
-
-@pytest.fixture(scope="module")
-def template():
-    return load_template()
 
 
 @pytest.fixture(scope="module")
