@@ -5,7 +5,12 @@ canine/premolar junctions or canine lateral surfaces, enamel/root transitions an
 skin targets of ``al``, ``prn``, ``ch`` (skin-only) and ``sd``, ``id`` (lip margins) in the head frame's frontal view
 (left-right = horizontal guides' position, superior = vertical); a second warp then refines the face.
 
-Rules, selectable per feature (the paper's are the defaults):
+Rules, selectable per feature. The paper's are the defaults but for the nose tip: Rynn et al.'s regressions
+measured better than Krogman's rule on both development heads with every table (true skin -> reconstruction within
+2.5 mm, automatic landmarks: the sample 41.7 -> 46.1 % with the obese build, 20.3 -> 21.2 % normal, 26.8 -> 27.4 % with
+the T-Table; rt-head-chus082 50.6 -> 51.6 % normal, 43.8 -> 45.0 % T-Table). On rt-head-chus082's resorbed maxilla
+the nasal spine measures 3.4 mm and Krogman's rule put the tip 15 mm in front of nasion; its nose stands 34.5 mm,
+Rynn's 32 mm.
 
 ========== ================ ==============================================================================
 feature    rule             what it does
@@ -63,7 +68,7 @@ class Guides:
 @dataclass(frozen=True)
 class HintOptions:
     nose_width: str = "paper"
-    nose_tip: str = "krogman"
+    nose_tip: str = "rynn2010"
     mouth: str = "paper"
     lips: str = "paper"
     nose_wing_margin_mm: float = 5.0

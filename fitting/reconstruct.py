@@ -33,6 +33,8 @@ HINTED_SKIN_ONLY = ("al_L", "al_R", "prn", "ch_L", "ch_R")
 #: How far inside the skull surface bone-valued CT still counts as its bone (the mandible and the vault are
 #: under 15 mm thick, so no point inside them lies farther from their surface).
 BONE_REACH_MM = 15.0
+#: A depth ray that meets the skull again this close after leaving it points back into the head (depth_directions).
+BONE_AGAIN_MM = 10.0
 
 
 class ReconstructionError(FaceReconError, ValueError):
@@ -59,6 +61,7 @@ class SkullContext:
         self.closest = ClosestPoint(skull)
         self.face_tree = cKDTree(skull.vertices[skull.faces].mean(1))
         self.area_normals = skull.face_normals(unit=False)
+        self.centre = skull.vertices.mean(0) if len(skull.vertices) else np.zeros(3)
 
     def normals_at(self, points: np.ndarray, radius_mm: float) -> np.ndarray:
         return smoothed_normals(self.skull, points, radius_mm=radius_mm, tree=self.face_tree,
@@ -217,10 +220,37 @@ def check_on_skull(ctx: SkullContext, names: list[str], points_lps: np.ndarray) 
 
 
 def depth_directions(ctx: SkullContext, options: ReconstructOptions, names: list[str],
-                     points_lps: np.ndarray) -> np.ndarray:  # fmt: skip
+                     points_lps: np.ndarray, notes: list[str] | None = None) -> np.ndarray:  # fmt: skip
     """(N, 3) unit tissue-depth directions (paper §3): the skull normal averaged over `normal_radius_mm`, or the
-    landmark's overridden direction."""
+    landmark's overridden direction.
+
+    Where the bone is thin and folded (a resorbed maxilla at the nasal aperture, the A point of an edentulous
+    planning CT) the faces within the radius include the far sides of the plates, and their mean can point back
+    into the head: the depth ray then runs into bone again within BONE_AGAIN_MM (rt-head-chus082's A point: at
+    1.9 mm, its normal 115° from outward). Such a direction is made again from the faces that face away from the
+    skull's centre only, or, if that ray too meets the bone, taken as the direction from the centre (radial);
+    `notes` says which.
+    """
     normals = ctx.normals_at(points_lps, options.normal_radius_mm)
+    points_lps = np.atleast_2d(np.asarray(points_lps, float))
+    back = ctx.caster.first_hit(points_lps + normals, normals).distance < BONE_AGAIN_MM
+    for k in np.flatnonzero(back):
+        if names[k] in options.direction_overrides:
+            continue
+        radial = points_lps[k] - ctx.centre
+        radial /= np.linalg.norm(radial)
+        ids = np.asarray(ctx.face_tree.query_ball_point(points_lps[k], options.normal_radius_mm), dtype=np.int64)
+        outward = ctx.area_normals[ids][ctx.area_normals[ids] @ radial > 0].sum(0)
+        n = outward / np.linalg.norm(outward) if np.any(outward) else radial
+        if ctx.caster.first_hit(points_lps[k] + n, n).distance[0] < BONE_AGAIN_MM:
+            n, how = radial, "the direction from the skull's centre"
+        else:
+            how = "the outward-facing faces' mean normal"
+        if notes is not None:
+            angle = np.degrees(np.arccos(np.clip(normals[k] @ n, -1.0, 1.0)))
+            notes.append(f"{names[k]}: the skull normal ran back into bone within {BONE_AGAIN_MM:g} mm; {how} "
+                         f"used instead ({angle:.0f}° from it)")  # fmt: skip
+        normals[k] = n
     for k, name in enumerate(names):
         if name in options.direction_overrides:
             v = np.asarray(options.direction_overrides[name], float)
@@ -287,7 +317,7 @@ def reconstruct(
     # Tissue-depth vectors (paper §3): q = s + d * n, n averaged over a radius.
     s = np.array([landmarks[i] for i in ids])
     check_on_skull(ctx, ids, s)
-    normals = depth_directions(ctx, options, ids, s)
+    normals = depth_directions(ctx, options, ids, s, notes)
     depths: dict[str, dict[str, Any]] = {}
     d = np.zeros(len(ids))
     for k, i in enumerate(ids):

@@ -113,7 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "default) or ict (the template's 100 identity modes, regularised by the evidence)")
     rc.add_argument("--no-extra", action="store_true", help="no automatic extra landmarks (paper section 4.2)")
     rc.add_argument("--no-hints", action="store_true", help="ignore the guides (paper section 4.3)")
-    rc.add_argument("--nose-tip", choices=("krogman", "rynn2010"), default="krogman", help="nose tip rule")
+    rc.add_argument("--nose-tip", choices=("krogman", "rynn2010"), default="rynn2010",
+                    help="nose tip rule (default rynn2010: Rynn et al. 2010; krogman: the paper's)")
     rc.add_argument("--mouth", choices=("paper", "stephan2003"), default="paper", help="mouth width rule")
     rc.add_argument("--normal-radius", type=float, default=5.0, help="mm over which skull normals are averaged")
     rc.add_argument("--direction", action="append", default=[], metavar="ID=X,Y,Z", type=_direction,

@@ -79,6 +79,25 @@ def test_landmarks_are_placed_and_the_fit_has_no_folds_for_any_build(planning_ca
         assert result.folds["triangles"] == 0
 
 
+def test_the_fitted_face_keeps_its_nose_on_a_resorbed_maxilla(planning_case):
+    """The edentulous maxilla is thin and folded at the A point: the skull normal averaged there pointed back into
+    the head (115° from outward), the A point's skin target went behind the bone, and the nose tip built on it
+    stood 5 mm behind the skin nasion. The depth ray now leaves the bone, and the fitted nose stands out of the
+    face as the true one does (34.5 mm in front of the reference nasion; measured 32 mm with Rynn's rule)."""
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.resources import resource_path
+
+    planning_case.set_table_choice(TableChoice(sex="F"))
+    result = steps.fit(planning_case)
+    frame = {k: np.asarray(v) for k, v in result.extra["head_frame"].items()}
+    assert np.asarray(result.depths["a"]["normal"]) @ frame["anterior"] > 0.5, result.depths["a"]
+    assert any(n.startswith("a: the skull normal ran back into bone") for n in result.notes), result.notes
+    ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
+    n = ref.points_lps[ref.names.index("n")]
+    tip = result.skin_targets.points_lps[result.skin_targets.names.index("prn")]
+    assert (tip - n) @ frame["anterior"] > 25.0, tip
+
+
 def test_the_evaluation_against_the_true_skin(planning_case):
     """The face region is built from this head's own landmarks (none estimated now that the front of the face is
     kept) and the reconstruction is compared with the skin the extraction found."""
