@@ -21,7 +21,7 @@ from facerecon.session import records, steps
 from facerecon.session.case import Case
 from facerecon.session.folder import case_from_extract_folder, case_from_reconstruction_folder
 from facerecon.session.provenance import sha256_file
-from facerecon.volume.errors import OutputError
+from facerecon.volume.errors import FaceReconError, OutputError
 from facerecon.volume.files import check_writable_folder, result_set
 from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 
@@ -194,18 +194,24 @@ def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool,
 
 def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, dict[str, Any]]:
     """`facerecon pose`: the head of a `reconstruct` folder with each of `expressions` (name -> shape weights),
-    carried by the fit's own map (``warp_state.npz``) without refitting; ``reconstruction_NAME.ply`` and
-    ``expressions.json`` written into the folder. Returns the entries written."""
+    posed by the fit's own map (``warp_state.npz``: its Jacobians, the jaw's hinge) without refitting; the skull
+    the skin is kept out of is extracted again from the CT the folder names (at the levels it used) when the CT is
+    still there. ``reconstruction_NAME.ply`` and ``expressions.json`` written into the folder. Returns the entries
+    written."""
     case, record = case_from_reconstruction_folder(folder)
     mesh, template = case.reconstruction.mesh, case.template
-    warp, linear, aligned = records.read_warp_state(folder)
+    warp, linear, aligned, hinge = records.read_warp_state(folder)
+    try:
+        steps.extract(case)
+    except (FaceReconError, OSError):
+        pass  # the CT moved or is gone: posed without the bone check, and expressions.json says so
     comments = [f"facerecon pose of {record['input']['path']}", f"input sha256 {record['input']['sha256']}",
                 f"reconstruction.ply sha256 {sha256_file(folder / 'reconstruction.ply')}",
                 f"template {template.info.get('version')}"]  # fmt: skip
     files = {f"reconstruction_{n}.ply" for n in expressions} | {records.EXPRESSIONS_RECORD}
+    poser = records.head_poser(case, mesh, jacobians(warp, linear, aligned, mesh.faces), hinge)
     with result_set(folder, replaces=files, reads=(records.EXPRESSIONS_RECORD,)) as staged:
-        return records.write_expressions(mesh, jacobians(warp, linear, aligned, mesh.faces), expressions, staged,
-                                         comments, template, None)  # fmt: skip
+        return records.write_expressions(poser, expressions, staged, comments, template)
 
 
 def open_reconstruction(folder: Path, *, truth: Path | None = None) -> tuple[Case, dict[str, Any]]:

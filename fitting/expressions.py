@@ -29,16 +29,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import sparse
+from scipy import ndimage, sparse
+from scipy.spatial import cKDTree
 
 from facerecon.resources import resource_path
 from facerecon.volume.errors import FaceReconError
+from facerecon.volume.mesh import Mesh
+from facerecon.volume.model import Volume
 
+from .geometry import ClosestPoint, smoothed_normals
+from .reconstruct import BONE_REACH_MM, folded
 from .template import lps_document, require_files
 from .warp import ThinPlateWarp
 
-__all__ = ["PRESETS", "Expressions", "ExpressionError", "carried", "carry", "jacobians", "load_expressions",
-           "parse_weights", "shipped_expressions"]  # fmt: skip
+__all__ = ["PRESETS", "BoneGuard", "Expressions", "ExpressionError", "Hinge", "Poser", "carried", "carry", "jacobians",
+           "load_expressions", "parse_weights", "shipped_expressions"]  # fmt: skip
 
 #: The presets by their action units (weight 1: the shape's full extent as captured). AU23 (lip tightener) has
 #: no shape in the model; anger takes its nearest, AU24 (lip pressor). Surprise's jaw drop is AU27 at 0.4 (the
@@ -55,6 +60,18 @@ PRESETS: dict[str, dict[str, float]] = {
 #: Rounds of one-ring averaging of the fit's Jacobians before they carry a shape (:func:`carry`).
 JACOBIAN_SMOOTHING = 10
 MAX_WEIGHT = 1.5  # a weight beyond the capture's extent by half is refused: the skin would tear through itself
+#: The shape that opens the jaw (AU26/AU27): posed as a rotation about this skull's condyles (:class:`Poser`).
+JAW_SHAPE = "jawOpen"
+#: The regions that make faces; skin farther than STILL_RAMP_MM from them (neck, back of the head, ears) stays put,
+#: with a smooth (cosine) fade in between.
+MOVING_REGIONS = ("face", "lips", "nose", "eyebrows", "eyelids")
+STILL_RAMP_MM = 30.0
+#: Rings over which the skin around a vertex pushed out of the bone follows it, each ring at PUSH_DECAY of the last
+PUSH_RINGS = 20
+PUSH_DECAY = 0.95
+PUSH_DEPTH_MM = 2.0
+#: Skin kept this far outside the bone in every expression (pushed out along the bone's normal where it is not).
+CLEARANCE_MM = 0.5
 
 
 class ExpressionError(FaceReconError, ValueError):
@@ -162,13 +179,7 @@ def jacobians(warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray,
     (:func:`carried`)."""
     jac = warp.jacobian(aligned).reshape(-1, 9)
     if faces is not None:
-        f = np.asarray(faces)
-        n = len(aligned)
-        rows = np.r_[f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0], np.arange(n)]
-        cols = np.r_[f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2], np.arange(n)]
-        adj = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
-        adj.data[:] = 1.0  # each neighbour once, however many triangles share the edge
-        mean = sparse.diags(1.0 / np.asarray(adj.sum(1)).ravel()) @ adj
+        mean = _one_ring_mean(faces, len(aligned))
         for _ in range(JACOBIAN_SMOOTHING):
             jac = mean @ jac
     return jac.reshape(-1, 3, 3) @ np.asarray(linear)
@@ -184,3 +195,192 @@ def carry(warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray, displace
           faces: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """One displacement carried onto the fitted head (:func:`jacobians`, then :func:`carried`)."""
     return carried(jacobians(warp, linear, aligned, faces), displacement)
+
+
+def _one_ring_mean(faces: np.ndarray, n: int) -> sparse.csr_matrix:
+    """The (n, n) operator that averages each vertex's value with its one-ring neighbours' (each once)."""
+    f = np.asarray(faces)
+    rows = np.r_[f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0], np.arange(n)]
+    cols = np.r_[f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2], np.arange(n)]
+    adj = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
+    adj.data[:] = 1.0  # each neighbour once, however many triangles share the edge
+    return sparse.diags(1.0 / np.asarray(adj.sum(1)).ravel()) @ adj
+
+
+@dataclass(frozen=True)
+class Hinge:
+    """The jaw's hinge axis: through `centre` (LPS mm), along the unit `axis` (right condyle -> left)."""
+
+    centre: np.ndarray
+    axis: np.ndarray
+    source: str
+
+    @classmethod
+    def through(cls, left: np.ndarray, right: np.ndarray, source: str) -> Hinge:
+        left, right = np.asarray(left, float), np.asarray(right, float)
+        axis = left - right
+        if not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1.0:
+            raise ExpressionError(f"the condyles {left.round(1)} and {right.round(1)} make no hinge axis")
+        return cls(0.5 * (left + right), axis / np.linalg.norm(axis), source)
+
+    def rotate(self, points: np.ndarray, angles: np.ndarray | float) -> np.ndarray:
+        """`points` (N, 3) turned about the axis by `angles` (radians, one per point or one for all; Rodrigues)."""
+        p = np.atleast_2d(points) - self.centre
+        a = np.broadcast_to(np.asarray(angles, float), (len(p),))[:, None]
+        k = self.axis
+        return (p * np.cos(a) + np.cross(k, p) * np.sin(a) + np.outer(p @ k, k) * (1 - np.cos(a))) + self.centre
+
+
+class BoneGuard:
+    """The skull a posed head must stay out of: the cranium where it is, the mandible turned with the jaw.
+
+    The inside test is the CT's, as :func:`~facerecon.fitting.reconstruct.skin_skull_check` asks it (bone-valued
+    CT within BONE_REACH_MM of the skull surface), made per part: a point is in the cranium's bone where the
+    cranium is the nearer part and the CT there is bone; in the mandible's where, turned back by the jaw's angle,
+    it is nearer the mandible and in bone there. Without the CT the sign of the distance to each part decides.
+    """
+
+    def __init__(self, skull: Mesh, mandible_faces: np.ndarray, hinge: Hinge | None, *, volume: Volume | None = None,
+                 bone_level: float | None = None):  # fmt: skip
+        self.parts = {"cranium": skull.submesh(~mandible_faces), "mandible": skull.submesh(mandible_faces)}
+        self.closest = {k: ClosestPoint(m) for k, m in self.parts.items() if len(m.faces)}
+        self.hinge, self.volume, self.bone_level = hinge, volume, bone_level
+
+    def signed(self, points: np.ndarray, jaw_angle: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Per point, the signed distance to the skull posed with the jaw at `jaw_angle` (radians; < 0 inside the
+        bone) and the outward unit normal of the bone there (N, 3)."""
+        points = np.atleast_2d(points)
+        at = {"cranium": points}
+        if "mandible" in self.closest:
+            at["mandible"] = (self.hinge.rotate(points, -jaw_angle) if self.hinge is not None and jaw_angle
+                              else points)  # fmt: skip
+        found = {k: self.closest[k].signed(q) for k, q in at.items() if k in self.closest}
+        dist = {k: np.abs(f[0]) for k, f in found.items()}
+        out = np.full(len(points), np.inf)
+        normal = np.zeros((len(points), 3))
+        for k, (s, closest, _) in found.items():
+            other = [dist[o] for o in found if o != k]
+            # The nearer part answers (at its own pose's point): the other's bone is elsewhere.
+            mine = dist[k] <= (np.minimum.reduce([dist[o] for o in found if o != k]) if other else np.inf)
+            if self.volume is not None and self.bone_level is not None:
+                ijk = self.volume.lps_to_index(at[k])
+                hu = ndimage.map_coordinates(self.volume.hu, ijk[:, ::-1].T, order=1, mode="constant",
+                                             cval=float(self.volume.hu.min()))  # fmt: skip
+                inside = (hu >= self.bone_level) & (dist[k] <= BONE_REACH_MM)
+                s = np.where(inside, -dist[k], dist[k])
+            take = mine & (s < out)
+            if take.any():
+                n = smoothed_normals(self.parts[k], closest[take], radius_mm=3.0)
+                if k == "mandible" and self.hinge is not None and jaw_angle:
+                    n = self.hinge.rotate(n + self.hinge.centre, jaw_angle) - self.hinge.centre
+                out[take], normal[take] = s[take], n
+        return out, normal
+
+
+@dataclass
+class Posed:
+    """A head with an expression: its vertices and what posing it did."""
+
+    vertices: np.ndarray
+    info: dict[str, Any]
+
+
+class Poser:
+    """Expressions on one fitted head (see the module's notes), with anatomy deciding three things:
+
+    - **The jaw opens about this skull's hinge** (`hinge`, through the CT's condyles). The carried ``jawOpen``
+      is split into a turn about the hinge and what remains: its angle at weight 1 is the least-squares turn of
+      the chin and lower lip (the skin that moves most), each vertex follows the turn by its share of it (the
+      carried motion along the turn's direction over the full turn's, averaged over the one-ring, 0 to 1); the
+      rest of the capture's motion (its condyles' glide, the skin's stretch) is kept in proportion to what does
+      not follow the jaw. A weight turns each vertex by its share of the weight's angle, so the chin and the lower
+      lip (share 1) move on the arc about this skull's condyles, not the template's: a pure hinge, as the jaw
+      opens for the first two to three centimetres before the condyles glide forward.
+    - **The neck and the back of the head stay put**: every move fades to nothing over STILL_RAMP_MM from the
+      regions that make faces (the captures move the neck and ears by ~1 mm; a head turned in a portrait would
+      not).
+    - **No skin enters the bone**: with a :class:`BoneGuard`, every vertex (the neck region aside, as in the skin
+      check) closer than CLEARANCE_MM to the posed skull is pushed out along the bone's normal, its neighbours
+      following over a few rings (three rounds).
+    """
+
+    def __init__(self, head: Mesh, maps: np.ndarray, expressions: Expressions, region: np.ndarray,
+                 region_names: dict[int, str], template_vertices: np.ndarray, hinge: Hinge | None = None,
+                 guard: BoneGuard | None = None):  # fmt: skip
+        self.head, self.maps, self.ex, self.hinge, self.guard = head, maps, expressions, hinge, guard
+        n = len(head.vertices)
+        self.mean = _one_ring_mean(head.faces, n)
+        codes = [c for c, name in region_names.items() if name in MOVING_REGIONS]
+        moving = np.isin(region, codes)
+        far = cKDTree(template_vertices[moving]).query(template_vertices)[0] if moving.any() else np.zeros(n)
+        self.still = 0.5 * (1 + np.cos(np.pi * np.clip(far / STILL_RAMP_MM, 0.0, 1.0)))  # 1 on the face, 0 far off
+        self.neck = np.isin(region, [c for c, name in region_names.items() if name == "neck"])
+        self.jaw = self._jaw() if hinge is not None and JAW_SHAPE in expressions.names else None
+
+    def _jaw(self) -> dict[str, Any]:
+        x = self.head.vertices
+        d = carried(self.maps, self.ex.shapes[self.ex.names.index(JAW_SHAPE)])
+        r = x - self.hinge.centre
+        radial = r - np.outer(r @ self.hinge.axis, self.hinge.axis)
+        rho = np.linalg.norm(radial, axis=1)
+        tangent = np.cross(self.hinge.axis, radial) / np.maximum(rho, 1e-9)[:, None]
+        along = np.einsum("ij,ij->i", d, tangent)
+        size = np.linalg.norm(d, axis=1)
+        chin = size >= 0.8 * size.max()
+        angle = float((along[chin] * rho[chin]).sum() / (rho[chin] ** 2).sum())
+        share = np.clip(along / np.maximum(angle * rho, 1e-9), 0.0, 1.0)
+        for _ in range(5):
+            share = self.mean @ share
+        turned = self.hinge.rotate(x, share * angle) - x
+        return {"angle": angle, "share": share, "rest": d - turned,
+                "chin_rest_mm": float(np.median(np.linalg.norm((d - turned)[chin], axis=1)))}
+
+    def pose(self, weights: dict[str, float]) -> Posed:
+        """The head with the shapes' `weights` (:meth:`Expressions.shape_weights`)."""
+        x = self.head.vertices
+        rest = {s: w for s, w in weights.items() if not (self.jaw is not None and s == JAW_SHAPE)}
+        moved = carried(self.maps, self.ex.displacement(rest))
+        info: dict[str, Any] = {"still_ramp_mm": STILL_RAMP_MM}
+        jaw_angle = 0.0
+        if self.jaw is not None and weights.get(JAW_SHAPE):
+            w = weights[JAW_SHAPE]
+            jaw_angle = w * self.jaw["angle"]
+            share = self.jaw["share"]
+            moved += self.hinge.rotate(x, share * jaw_angle) - x + (w * (1.0 - share))[:, None] * self.jaw["rest"]
+            info["jaw"] = {"hinge": self.hinge.source, "angle_deg": round(float(np.degrees(jaw_angle)), 2),
+                           "hinge_centre_lps_mm": self.hinge.centre.round(2).tolist(),
+                           "hinge_axis": self.hinge.axis.round(4).tolist()}  # fmt: skip
+        elif weights.get(JAW_SHAPE):
+            info["jaw"] = {"hinge": "none (no condyles): the template's own jaw motion, carried"}
+        posed = x + self.still[:, None] * moved
+        if self.guard is not None:
+            posed, info["bone"] = self._clear(posed, jaw_angle)
+        return Posed(posed, info)
+
+    def _clear(self, posed: np.ndarray, jaw_angle: float) -> tuple[np.ndarray, dict[str, Any]]:
+        before = None
+        start = posed
+        pushed = np.zeros(len(posed), bool)
+        for _ in range(3):
+            s, n = self.guard.signed(posed, jaw_angle)
+            close = (s < CLEARANCE_MM) & (s > -PUSH_DEPTH_MM) & ~self.neck
+            if before is None:
+                before = {"vertices_inside_bone": int(((s < 0) & ~self.neck).sum()),
+                          "max_depth_inside_bone_mm": round(float(max(0.0, -s[~self.neck].min(initial=0.0))), 2)}
+            if not close.any():
+                break
+            pushed |= close
+            push = np.zeros_like(posed)
+            push[close] = (CLEARANCE_MM - s[close])[:, None] * n[close]
+            field_ = push.copy()
+            for _ in range(PUSH_RINGS):
+                field_ = PUSH_DECAY * (self.mean @ field_)
+                field_[close] = push[close]
+            posed = posed + field_ * ~self.neck[:, None]
+        s, _ = self.guard.signed(posed, jaw_angle)
+        left = (s < 0) & ~self.neck
+        return posed, {"before_clearance": before, "clearance_mm": CLEARANCE_MM, "vertices_pushed": int(pushed.sum()),
+                       "triangles_turned_by_push": int(folded(Mesh(start, self.head.faces),
+                                                              Mesh(posed, self.head.faces)).sum()),
+                       "vertices_inside_bone": int(left.sum()),
+                       "max_depth_inside_bone_mm": round(float(max(0.0, -s[~self.neck].min(initial=0.0))), 2)}

@@ -19,6 +19,7 @@ import time
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from facerecon.volume.mesh import Mesh
 
@@ -90,3 +91,15 @@ def isolate_skull(skull: Mesh, atlas: SkullAtlas, *, axes_known: bool = True, to
         info["other_extent_mm"] = [round(float(x), 1) for x in hi - lo]
         info["other_centroid_lps_mm"] = [round(float(x), 1) for x in other.vertices.mean(0)]
     return proper, other, reg, info
+
+
+def mandible_faces(skull: Mesh, atlas: SkullAtlas, reg: Registration) -> np.ndarray:
+    """(F,) bool: the triangles of `skull` (the CT's skull, in the CT frame) that are the mandible's, by the
+    nearest vertex of the reference skull posed with `reg` (a triangle goes with two of its three corners)."""
+    _, nearest = cKDTree(posed_atlas(atlas, reg).vertices).query(skull.vertices)
+    return (atlas.part[nearest] == MANDIBLE)[skull.faces].sum(axis=1) >= 2
+
+
+def condyles(atlas: SkullAtlas, reg: Registration) -> tuple[np.ndarray, np.ndarray]:
+    """The tops of the CT's mandibular condyles (left, right; LPS mm): the reference skull's, through `reg`."""
+    return tuple(reg.forward(atlas.landmarks[n][None], MANDIBLE)[0] for n in ("cd_L", "cd_R"))

@@ -8,8 +8,9 @@ Usage::
         --landmarks resources/samples/vhf/skull_landmarks.mrk.json --guides resources/samples/vhf/guides.json
     python scripts/render_expressions.py /tmp/recon docs/expressions/presets_sample.png
 
-The shapes are carried by the folder's own fit (``warp_state.npz``), as `facerecon pose` does; the texture and
-the eyes are the folder's (``reconstruction_texture.png``, ``eyes.ply``). The eyes stay as they are.
+The presets are posed by `facerecon pose` itself (the folder's own fit, the jaw about the skull's hinge, the skin
+kept out of the bone; ``reconstruction_NAME.ply`` written into the folder); the texture and the eyes are the
+folder's (``reconstruction_texture.png``, ``eyes.ply``). The eyes stay as they are.
 """
 
 from __future__ import annotations
@@ -22,11 +23,11 @@ import numpy as np
 from PIL import Image
 
 from facerecon.fitting.colour import texture_uv
-from facerecon.fitting.expressions import PRESETS, carried, jacobians, shipped_expressions
+from facerecon.fitting.expressions import PRESETS, shipped_expressions
 from facerecon.fitting.template import load_template
+from facerecon.jobs import pose
 from facerecon.render import add_meshes, centre_radius, head_meshes, panels, set_view, write_png
-from facerecon.session.records import read_warp_state
-from facerecon.volume.mesh import Mesh, read_ply, read_ply_colours
+from facerecon.volume.mesh import read_ply, read_ply_colours
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,18 +36,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("out", type=Path, help="the PNG to write")
     args = ap.parse_args(argv)
     head = read_ply(args.folder / "reconstruction.ply")
-    warp, linear, aligned = read_warp_state(args.folder)
     ex = shipped_expressions(len(head.vertices))
+    made = pose(args.folder, {n: ex.shape_weights(n) for n in PRESETS})
     record = json.loads((args.folder / "reconstruction.json").read_text())
     template = load_template()
     image = np.asarray(Image.open(args.folder / "reconstruction_texture.png").convert("RGB"))
     eyes_ply = args.folder / "eyes.ply"
     eyes = [(read_ply(eyes_ply), read_ply_colours(eyes_ply))] if eyes_ply.is_file() else []
-    maps = jacobians(warp, linear, aligned, head.faces)
     centre, radius = centre_radius(head)
     with panels((2, len(PRESETS)), (220 * len(PRESETS), 470)) as pl:
         for k, name in enumerate(PRESETS):
-            posed = Mesh(head.vertices + carried(maps, ex.displacement(ex.shape_weights(name))), head.faces)
+            posed = read_ply(args.folder / made[name]["file"])
             meshes = head_meshes(posed, (texture_uv(template), template.face_uv, image), eyes)
             for row, view in enumerate(("front", "oblique")):
                 pl.subplot(row, k)

@@ -21,10 +21,20 @@ from PIL import Image
 from facerecon.fitting.autolandmarks import Detection
 from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, texture, texture_uv
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
-from facerecon.fitting.expressions import PRESETS, ExpressionError, carried, jacobians, shipped_expressions
+from facerecon.fitting.expressions import (
+    PRESETS,
+    BoneGuard,
+    ExpressionError,
+    Hinge,
+    Poser,
+    jacobians,
+    shipped_expressions,
+)
 from facerecon.fitting.eyes import Eye, place_eyes
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
-from facerecon.fitting.reconstruct import SkullContext, depth_uncertainty, fitted_map, skin_skull_check
+from facerecon.fitting.reconstruct import depth_uncertainty, fitted_map
+from facerecon.fitting.skull_atlas import load_atlas
+from facerecon.fitting.skull_parts import condyles, mandible_faces
 from facerecon.fitting.tables import VALIDATION_ONLY
 from facerecon.fitting.warp import ThinPlateWarp
 from facerecon.resources import resource_path
@@ -352,12 +362,15 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
                       provenance=prov)  # fmt: skip
     write_markups(result.skin_targets, out / "skin_targets.mrk.json", name="skin targets", provenance=prov)
     files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
-    warp, linear = write_warp_state(result, out)
-    files[WARP_STATE] = "the fit's last warp and the similarity's scale and rotation (what `facerecon pose` needs)"
-    maps = jacobians(warp, linear, result.aligned_template.vertices, result.mesh.faces)
-    files.update(write_textured(result.mesh, maps, template, look or head_look(case), out, comments))
+    hinge = case_hinge(case)
+    warp, linear = write_warp_state(result, out, hinge)
+    files[WARP_STATE] = ("the fit's last warp, the similarity's scale and rotation and the jaw's hinge (what "
+                         "`facerecon pose` needs)")  # fmt: skip
+    poser = head_poser(case, result.mesh, jacobians(warp, linear, result.aligned_template.vertices, result.mesh.faces),
+                       hinge)  # fmt: skip
+    files.update(write_textured(poser, template, look or head_look(case), out, comments))
     if expressions:
-        made = write_expressions(result.mesh, maps, expressions, out, comments, template, case.skull_context())
+        made = write_expressions(poser, expressions, out, comments, template)
         files.update({e["file"]: f"the fitted head with expression {n}, the vertex order of reconstruction.ply"
                       for n, e in made.items()})  # fmt: skip
         files[EXPRESSIONS_RECORD] = "the expressions made: their shapes' weights, what they moved, bone checks"
@@ -368,15 +381,45 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
 
 
 # --- expressions -----------------------------------------------------------------------------------------------
-def write_warp_state(result, out: Path) -> tuple[ThinPlateWarp, np.ndarray]:
-    """``warp_state.npz``: the fit's last warp (pairs and smoothing) from the aligned template, and the
-    similarity's linear part; returns them."""
+def case_hinge(case: Case) -> Hinge | None:
+    """The jaw's hinge of the case's skull: through the CT's condyles, the reference skull's condyle tops carried
+    by the registration that isolated the skull (none when the isolation was skipped: a phantom, a bone surface
+    the reference does not fit)."""
+    made_for, reg = case.skull_registration or (None, None)
+    surfaces = case.surfaces
+    if reg is None or surfaces is None or made_for is not surfaces.skull:
+        return None
+    if surfaces.info.get("skull", {}).get("isolation", {}).get("skipped"):
+        return None
+    return Hinge.through(*condyles(load_atlas(), reg), "the CT's condyles (the reference skull's condyle tops "
+                         "through its registration to this skull)")  # fmt: skip
+
+
+def head_poser(case: Case, mesh: Mesh, maps: np.ndarray, hinge: Hinge | None) -> Poser:
+    """The :class:`Poser` of a fitted head: with the case's skull (and CT, if read) as its :class:`BoneGuard`
+    when the case has its registration, the jaw about `hinge`."""
+    template = case.template
+    guard = None
+    if hinge is not None and case.skull_registration is not None:
+        skull, reg = case.skull_registration
+        volume = case.volume
+        guard = BoneGuard(skull, mandible_faces(skull, load_atlas(), reg), hinge, volume=volume,
+                          bone_level=case.surfaces.thresholds.bone if volume is not None else None)  # fmt: skip
+    return Poser(mesh, maps, shipped_expressions(len(mesh.vertices)), template.region, template.region_names,
+                 template.mesh.vertices, hinge, guard)  # fmt: skip
+
+
+def write_warp_state(result, out: Path, hinge: Hinge | None = None) -> tuple[ThinPlateWarp, np.ndarray]:
+    """``warp_state.npz``: the fit's last warp (pairs and smoothing) from the aligned template, the similarity's
+    linear part and the jaw's `hinge` (if known); returns the warp and the linear part."""
     warp, linear = fitted_map(result)
     smoothing = warp.smoothing if warp.smoothing is not None else np.zeros(len(warp.source))
     buf = io.BytesIO()
+    extra = ({"hinge_centre": hinge.centre, "hinge_axis": hinge.axis, "hinge_source": np.array(hinge.source)}
+             if hinge is not None else {})  # fmt: skip
     np.savez_compressed(buf, pair_names=np.array(result.pair_names), pairs_source=warp.source,
                         pairs_target=warp.target, smoothing=smoothing, linear=linear,
-                        aligned_template=result.aligned_template.vertices)  # fmt: skip
+                        aligned_template=result.aligned_template.vertices, **extra)  # fmt: skip
     atomic_write_bytes(out / WARP_STATE, [buf.getvalue()])
     return warp, linear
 
@@ -411,13 +454,13 @@ def head_look(case: Case, colours: Colours | None = None) -> Look:
     return Look(colours, texture(case.template, colours), eyes, notes)
 
 
-def write_textured(mesh: Mesh, maps: np.ndarray, template, look: Look, out: Path,
-                   comments: list[str]) -> dict[str, str]:  # fmt: skip
+def write_textured(poser: Poser, template, look: Look, out: Path, comments: list[str]) -> dict[str, str]:
     """The head in colour: ``reconstruction_texture.png`` (skin, lips, brows on the template's UVs) with
     ``reconstruction.mtl`` for the OBJ, the eyeballs in the skull's orbits (``eyes.ply``, :mod:`.eyes`), and
     ``reconstruction.glb`` (the textured head, node "skin", every expression preset but neutral as a named morph
-    target, carried by the fit's `maps` as :func:`write_expressions` does; nodes "eye_L", "eye_R")."""
+    target, posed by `poser` as :func:`write_expressions` does; nodes "eye_L", "eye_R")."""
     colours, eyes, notes = look.colours, look.eyes, look.eye_notes
+    mesh, ex = poser.head, poser.ex
     png = io.BytesIO()
     Image.fromarray(look.image).save(png, format="PNG", pnginfo=_png_text({"Software": "facerecon reconstruct",
                                                                            "Source": "; ".join(comments)}))  # fmt: skip
@@ -425,8 +468,7 @@ def write_textured(mesh: Mesh, maps: np.ndarray, template, look: Look, out: Path
     mtl = ["# facerecon reconstruction material", "newmtl skin", "Ka 0 0 0", "Kd 1 1 1", "Ks 0.05 0.05 0.05",
            "Ns 20", "d 1", "illum 2", "map_Kd reconstruction_texture.png"]  # fmt: skip
     atomic_write_bytes(out / "reconstruction.mtl", [("\n".join(mtl) + "\n").encode()])
-    ex = shipped_expressions(len(mesh.vertices))
-    targets = {n: carried(maps, ex.displacement(ex.shape_weights(n))) for n in PRESETS if n != "neutral"}
+    targets = {n: poser.pose(ex.shape_weights(n)).vertices - mesh.vertices for n in PRESETS if n != "neutral"}
     files: dict[str, str] = {}
     if eyes:
         offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
@@ -443,7 +485,8 @@ def write_textured(mesh: Mesh, maps: np.ndarray, template, look: Look, out: Path
               extras={"comments": comments, "frame": "glTF: +Y = superior, +Z = anterior, metres, about the head's "
                       "centre (LPS mm at the head's centre: " + ", ".join(f"{x:.2f}" for x in mesh.vertices.mean(0))
                       + ")", "colours_hsv": dataclasses.asdict(colours), "expressions_version": ex.version,
-                      "morph_targets": "the expression presets, carried by the fit's Jacobian",
+                      "morph_targets": "the expression presets, posed as reconstruction_NAME.ply is (the fit's "
+                      "Jacobian, the jaw about this skull's hinge, the neck still, the skin out of the bone)",
                       "eyes": {e.side: {"centre_lps_mm": e.centre.round(2).tolist(),
                                         "corneal_apex_lps_mm": e.apex.round(2).tolist()} for e in eyes},
                       "eye_notes": notes})  # fmt: skip
@@ -454,8 +497,9 @@ def write_textured(mesh: Mesh, maps: np.ndarray, template, look: Look, out: Path
             + ")"}  # fmt: skip
 
 
-def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray]:
-    """The warp, the similarity's linear part and the aligned template's vertices a reconstruction folder keeps."""
+def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray, Hinge | None]:
+    """The warp, the similarity's linear part, the aligned template's vertices and the jaw's hinge (None if the
+    fit had none) a reconstruction folder keeps."""
     path = folder / WARP_STATE
     if not path.is_file():
         raise ExpressionError(f"{folder}: no {WARP_STATE} (made by facerecon reconstruct since expressions "
@@ -463,35 +507,34 @@ def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray
     with np.load(path, allow_pickle=False) as st:
         warp = ThinPlateWarp(st["pairs_source"], st["pairs_target"], names=[str(n) for n in st["pair_names"]],
                              smoothing=st["smoothing"])  # fmt: skip
-        return warp, st["linear"], st["aligned_template"]
+        hinge = (Hinge(st["hinge_centre"], st["hinge_axis"], str(st["hinge_source"])) if "hinge_axis" in st.files
+                 else None)  # fmt: skip
+        return warp, st["linear"], st["aligned_template"], hinge
 
 
-def write_expressions(mesh: Mesh, maps: np.ndarray, expressions: dict[str, dict[str, float]], out: Path,
-                      comments: list[str], template,
-                      ctx: SkullContext | None) -> dict[str, dict[str, Any]]:  # fmt: skip
-    """``reconstruction_NAME.ply`` for each expression (name -> shape weights, carried by the fit's `maps`, see
-    :func:`.expressions.jacobians`) and ``expressions.json`` (merged with the one `out` has); with the skull
-    (`ctx`), each is checked for skin inside the bone. Returns the entries written."""
-    ex = shipped_expressions(len(mesh.vertices))
+def write_expressions(poser: Poser, expressions: dict[str, dict[str, float]], out: Path, comments: list[str],
+                      template) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """``reconstruction_NAME.ply`` for each expression (name -> shape weights, posed by `poser`: carried by the
+    fit's Jacobians, the jaw about this skull's hinge, the neck still, the skin kept out of the bone when the
+    poser has the skull) and ``expressions.json`` (merged with the one `out` has). Returns the entries written."""
+    ex, mesh = poser.ex, poser.head
     path = out / EXPRESSIONS_RECORD
     record = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
     made: dict[str, dict[str, Any]] = {}
     for name, weights in expressions.items():
-        moved = carried(maps, ex.displacement(weights))
-        posed = Mesh(mesh.vertices + moved, mesh.faces)
+        posed = poser.pose(weights)
+        moved = posed.vertices - mesh.vertices
         file = f"reconstruction_{name}.ply"
         spec = ", ".join(f"{s}={w:g}" for s, w in weights.items()) or "none"
-        write_ply(posed, out / file, comments=[*comments, f"expression {name}: {spec}", f"expressions {ex.version}"],
+        write_ply(Mesh(posed.vertices, mesh.faces), out / file,
+                  comments=[*comments, f"expression {name}: {spec}", f"expressions {ex.version}"],
                   vertex_scalars={"region": template.region.astype(np.float32)})  # fmt: skip
-        entry: dict[str, Any] = {"file": file, "shape_weights": weights, "expressions_version": ex.version,
-                                 "carried": "by the fit's Jacobian (deformation transfer), averaged over ~1 cm",
-                                 "max_moved_mm": round(float(np.linalg.norm(moved, axis=1).max()), 2),
-                                 "sha256": sha256_file(out / file)}  # fmt: skip
-        if ctx is not None:
-            check = skin_skull_check(ctx, posed, region=template.region, region_names=template.region_names)
-            entry["skin_inside_bone"] = {k: check[k] for k in ("area_inside_bone_mm2", "vertices_inside_bone",
-                                                               "max_depth_inside_bone_mm")}  # fmt: skip
-        made[name] = entry
+        made[name] = {"file": file, "shape_weights": weights, "expressions_version": ex.version,
+                      "carried": "by the fit's Jacobian (deformation transfer), averaged over ~1 cm",
+                      "max_moved_mm": round(float(np.linalg.norm(moved, axis=1).max()), 2),
+                      **posed.info, "sha256": sha256_file(out / file)}  # fmt: skip
+        if "bone" not in posed.info:
+            made[name]["bone"] = "not checked: the skull was not at hand (its CT not read)"
     record = {"tool": "facerecon", "frame": "LPS", "units": "mm", "expressions_version": ex.version,
               "expressions_source": ex.info.get("source"), "expressions": {**record.get("expressions", {}), **made}}
     write_json(path, record)

@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facerecon.fitting.expressions import PRESETS, ExpressionError, carry, parse_weights, shipped_expressions
+from facerecon.fitting.expressions import (
+    PRESETS,
+    BoneGuard,
+    ExpressionError,
+    Hinge,
+    Poser,
+    carry,
+    jacobians,
+    parse_weights,
+    shipped_expressions,
+)
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
 from facerecon.fitting.reconstruct import ReconstructOptions, SkullContext, fitted_map, reconstruct
@@ -125,3 +135,92 @@ def test_bad_expressions_are_one_clear_error(expressions):
     with pytest.raises(ExpressionError, match="--expression-au: expected NAME=WEIGHT"):
         parse_weights("AU12", "--expression-au")
     assert parse_weights(" AU12=0.8, AU6=0.5 ", "x") == {"AU12": 0.8, "AU6": 0.5}
+
+
+@pytest.fixture(scope="module")
+def poser_parts(fitted, template):
+    """The sample's skull registered to the reference (its condyles, its mandible's triangles) and the CT."""
+    from facerecon.fitting.autolandmarks import register_atlas
+    from facerecon.fitting.skull_atlas import load_atlas
+    from facerecon.fitting.skull_parts import condyles, mandible_faces
+
+    result, warp, linear = fitted
+    volume = load_volume(SAMPLE / "vhf_head_1mm.mha")
+    surfaces = extract_surfaces(volume)
+    atlas = load_atlas()
+    reg = register_atlas(atlas, surfaces.skull)
+    hinge = Hinge.through(*condyles(atlas, reg), "test")
+    maps = jacobians(warp, linear, result.aligned_template.vertices, result.mesh.faces)
+    guard = BoneGuard(surfaces.skull, mandible_faces(surfaces.skull, atlas, reg), hinge, volume=volume,
+                      bone_level=surfaces.thresholds.bone)  # fmt: skip
+    return result, maps, hinge, guard
+
+
+def _poser(poser_parts, expressions, template, hinge="ct", guard=True) -> Poser:
+    result, maps, ct_hinge, bone = poser_parts
+    return Poser(result.mesh, maps, expressions, template.region, template.region_names, template.mesh.vertices,
+                 ct_hinge if hinge == "ct" else hinge, bone if guard else None)  # fmt: skip
+
+
+def test_the_jaw_opens_about_this_skull_s_condyles(poser_parts, expressions, template):
+    """The condyles found through the registration are the sample's (about 10 cm apart, behind and above the
+    chin); surprise's jaw drop turns the chin about them: at least 4 mm of arc, and the turn, not the template's
+    own path, decides where the chin goes (a hinge 3 cm lower sends it elsewhere)."""
+    result, _, hinge, _ = poser_parts
+    head = result.mesh.vertices
+    chin = _nearest(template, "pog")
+    frame = {k: np.asarray(v) for k, v in result.extra["head_frame"].items()}
+    assert abs(hinge.axis @ frame["left"]) > 0.95  # the axis runs left-right
+    # The chin skin lies ~9 cm in front of the condyles and ~6 cm below them on this head (measured 92 / 60 mm).
+    assert (head[chin] - hinge.centre) @ frame["anterior"] > 60 and (hinge.centre - head[chin]) @ frame["superior"] > 40
+    poser = _poser(poser_parts, expressions, template, guard=False)
+    posed = poser.pose(expressions.shape_weights("surprise"))
+    angle = np.radians(posed.info["jaw"]["angle_deg"])
+    share = poser.jaw["share"][chin]
+    r = head[chin] - hinge.centre
+    rho = np.linalg.norm(r - (r @ hinge.axis) * hinge.axis)
+    assert share > 0.9 and abs(angle) * share * rho >= 4.0, (angle, share, rho)
+    # The chin rides on the circle about the hinge, but for the share of the capture's glide it keeps where it
+    # follows the jaw less than fully (1 - share) and for the brows' and lids' shapes in surprise (hundredths of a
+    # millimetre there).
+    turned = hinge.rotate(head[chin][None], share * angle)[0]
+    glide = 0.4 * (1.0 - share) * np.linalg.norm(poser.jaw["rest"][chin])
+    assert np.linalg.norm(posed.vertices[chin] - turned) < glide + 0.05
+    lower = Hinge(hinge.centre - 30.0 * frame["superior"], hinge.axis, "30 mm lower")
+    other = _poser(poser_parts, expressions, template, hinge=lower, guard=False).pose(
+        expressions.shape_weights("surprise"))
+    assert np.linalg.norm(other.vertices[chin] - posed.vertices[chin]) > 2.0
+
+
+def test_the_neck_and_the_back_of_the_head_stay_put(poser_parts, expressions, template):
+    poser = _poser(poser_parts, expressions, template, guard=False)
+    far = poser.still == 0.0
+    for name in PRESETS:
+        moved = np.linalg.norm(poser.pose(expressions.shape_weights(name)).vertices - poser.head.vertices, axis=1)
+        assert np.all(moved[far] == 0.0), name
+        # The neck and the scalp: measured medians 0.00 / <= 0.01 mm. (The ears, 1-2 cm from the face region's
+        # edge, keep part of the captures' own ~1 mm: smile 0.56 mm.)
+        for region in ("neck", "scalp"):
+            assert np.median(moved[template.region_mask(region)]) < 0.05, (name, region)
+    # The face itself is not faded: the still weight is 1 on every region that makes expressions.
+    assert np.all(poser.still[template.region_mask("lips", "eyebrows", "eyelids", "nose")] == 1.0)
+
+
+def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, template):
+    """With the skull (the mandible turned with the jaw), every preset's skin ends outside the bone; what was
+    pushed out is recorded. Intrusions deeper than PUSH_DEPTH_MM are left and reported (a capture's mouth corner
+    driven through the teeth: pushing it out along the bone turns the lips' triangles)."""
+    poser = _poser(poser_parts, expressions, template)
+    for name in PRESETS:
+        bone = poser.pose(expressions.shape_weights(name)).info["bone"]
+        assert bone["vertices_inside_bone"] <= max(1, bone["before_clearance"]["vertices_inside_bone"] // 10), bone
+        cleared = bone["before_clearance"]["vertices_inside_bone"] - bone["vertices_inside_bone"]
+        assert bone["vertices_pushed"] >= cleared, bone
+    # The guard's own test: a point pushed 5 mm into the vault is inside, 5 mm out of it is outside.
+    _, _, _, guard = poser_parts
+    vertex = _nearest(template, "g")
+    n = guard.signed(poser.head.vertices[vertex][None])[1][0]
+    skull_g = guard.parts["cranium"].vertices[np.argmin(np.linalg.norm(guard.parts["cranium"].vertices
+                                                                         - poser.head.vertices[vertex], axis=1))]
+    s, _ = guard.signed(np.array([skull_g - 3.0 * n, skull_g + 5.0 * n]))
+    assert s[0] < 0 < s[1], s
