@@ -47,12 +47,13 @@ def test_processes_one_row_per_case_and_failures_kept(cases, tmp_path, capsys):
     # rounding across CPUs and BLAS builds moves them by hundredths (rounding the landmarks to 1e-5 mm moved the
     # headline by 0.02 point); a regression of one point fails.
     assert rows["caseA"]["status"] == "ok" and rows["caseA"]["landmarks"] == "file"
-    assert float(rows["caseA"]["within_2_5mm_pct"]) == pytest.approx(22.99, abs=0.3)
-    assert float(rows["caseA"]["mean_abs_mm"]) == pytest.approx(7.377, abs=0.05)
+    # Since the nose tip's default is Rynn et al.'s rule: 23.77 %, 7.309 mm (22.99 %, 7.377 mm with Krogman's).
+    assert float(rows["caseA"]["within_2_5mm_pct"]) == pytest.approx(23.77, abs=0.3)
+    assert float(rows["caseA"]["mean_abs_mm"]) == pytest.approx(7.309, abs=0.05)
     # The same CT without a landmark file: the full automatic pipeline, its landmark caveats in the row.
     assert rows["caseB"]["status"] == "ok" and rows["caseB"]["landmarks"] == "automatic"
-    assert float(rows["caseB"]["within_2_5mm_pct"]) == pytest.approx(22.71, abs=0.3)
-    assert float(rows["caseB"]["mean_abs_mm"]) == pytest.approx(7.346, abs=0.05)
+    assert float(rows["caseB"]["within_2_5mm_pct"]) == pytest.approx(23.07, abs=0.3)  # Krogman's: 22.71
+    assert float(rows["caseB"]["mean_abs_mm"]) == pytest.approx(7.298, abs=0.05)  # Krogman's: 7.346
     assert rows["caseB"]["undefined_landmarks"] == ""
     assert rows["caseC"]["status"] == "error" and "caseC.mha" in rows["caseC"]["error"]
     summary = json.loads((out / "summary.json").read_text())
@@ -97,7 +98,7 @@ def test_perfect_depths_over_many_cases_give_both_fits_per_row(cases, tmp_path, 
         row = next(csv.DictReader(fh))
     assert row["status"] == "ok", row["error"]
     # The table's side is caseA's ordinary row above (22.99 %); perfect depths measured 61.4 %.
-    assert float(row["table_within_2_5mm_pct"]) == pytest.approx(22.99, abs=0.3)
+    assert float(row["table_within_2_5mm_pct"]) == pytest.approx(23.77, abs=0.3)
     assert float(row["within_2_5mm_pct"]) > float(row["table_within_2_5mm_pct"]) + 20
     summary = json.loads((out / "summary.json").read_text())
     assert summary["validation_only"].startswith("VALIDATION ONLY") and summary["parameters"]["depths_from_ct"]

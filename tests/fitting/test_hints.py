@@ -38,7 +38,8 @@ def _moved(options: HintOptions) -> tuple[dict, list]:
 
 
 def test_paper_rules():
-    moved, report = _moved(HintOptions())
+    # The paper's rules (the defaults, but for the nose tip: Rynn et al.'s by default since it measured better).
+    moved, report = _moved(HintOptions(nose_tip="krogman"))
     # nose wings: aperture edge + 5 mm laterally, nothing else changes
     np.testing.assert_allclose(moved["al_L"], lps(17.0, 70, -50))
     np.testing.assert_allclose(moved["al_R"], lps(-17.0, 70, -50))
