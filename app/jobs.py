@@ -200,7 +200,7 @@ def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, di
     written."""
     case, record = case_from_reconstruction_folder(folder)
     mesh, template = case.reconstruction.mesh, case.template
-    warp, linear, aligned, hinge = records.read_warp_state(folder)
+    warp, linear, aligned, hinge, globes = records.read_warp_state(folder)
     try:
         steps.extract(case)
     except (FaceReconError, OSError):
@@ -209,7 +209,7 @@ def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, di
                 f"reconstruction.ply sha256 {sha256_file(folder / 'reconstruction.ply')}",
                 f"template {template.info.get('version')}"]  # fmt: skip
     files = {f"reconstruction_{n}.ply" for n in expressions} | {records.EXPRESSIONS_RECORD}
-    poser = records.head_poser(case, mesh, jacobians(warp, linear, aligned, mesh.faces), hinge)
+    poser = records.head_poser(case, mesh, jacobians(warp, linear, aligned, mesh.faces), hinge, globes)
     with result_set(folder, replaces=files, reads=(records.EXPRESSIONS_RECORD,)) as staged:
         return records.write_expressions(poser, expressions, staged, comments, template)
 

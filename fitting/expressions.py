@@ -42,8 +42,8 @@ from .reconstruct import BONE_REACH_MM, folded
 from .template import lps_document, require_files
 from .warp import ThinPlateWarp
 
-__all__ = ["PRESETS", "BoneGuard", "Expressions", "ExpressionError", "Hinge", "Poser", "carried", "carry", "jacobians",
-           "load_expressions", "parse_weights", "shipped_expressions"]  # fmt: skip
+__all__ = ["PRESETS", "BoneGuard", "Expressions", "ExpressionError", "Globe", "Hinge", "Poser", "carried", "carry",
+           "jacobians", "load_expressions", "parse_weights", "rest_lids", "shipped_expressions"]  # fmt: skip
 
 #: The presets by their action units (weight 1: the shape's full extent as captured). AU23 (lip tightener) has
 #: no shape in the model; anger takes its nearest, AU24 (lip pressor). Surprise's jaw drop is AU27 at 0.4 (the
@@ -72,6 +72,13 @@ PUSH_DECAY = 0.95
 PUSH_DEPTH_MM = 2.0
 #: Skin kept this far outside the bone in every expression (pushed out along the bone's normal where it is not).
 CLEARANCE_MM = 0.5
+#: The eyelids rest on the eyeballs: lid skin within half of LID_REACH_MM of a globe's front is set LID_MM off its
+#: surface (the lid's thickness over the tear film), no skin lies inside a globe, and the skin around follows over
+#: LID_RINGS rings (each LID_DECAY of the last).
+LID_MM = 1.0
+LID_REACH_MM = 6.0
+LID_RINGS = 8
+LID_DECAY = 0.85
 
 
 class ExpressionError(FaceReconError, ValueError):
@@ -277,6 +284,45 @@ class BoneGuard:
         return out, normal
 
 
+@dataclass(frozen=True)
+class Globe:
+    """An eyeball the lids rest on: its centre (LPS mm), radius (mm) and gaze (unit, towards the corneal apex)."""
+
+    centre: np.ndarray
+    radius: float
+    gaze: np.ndarray
+
+
+def rest_lids(vertices: np.ndarray, lids: np.ndarray, globes: list[Globe],
+              mean: sparse.csr_matrix) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+    """`vertices` (V, 3) with the eyelids resting on the eyeballs: each lid vertex in front of a globe's equator
+    and within half of LID_REACH_MM of its surface is moved (radially) to LID_MM off it, as is any vertex inside
+    a globe; the skin around follows over LID_RINGS rings of the mesh (`mean`: the one-ring average,
+    :func:`_one_ring_mean`), each ring LID_DECAY of the last. Returns them and what moved."""
+    info: dict[str, Any] = {"lid_mm": LID_MM, "reach_mm": 0.5 * LID_REACH_MM, "set": 0, "inside_before": 0}
+    delta = np.zeros_like(vertices)
+    fixed = np.zeros(len(vertices), bool)
+    for g in globes:
+        r = vertices - g.centre
+        dist = np.linalg.norm(r, axis=1)
+        unit = r / np.maximum(dist, 1e-9)[:, None]
+        gap = dist - g.radius
+        inside = gap < 0.5 * LID_MM
+        mine = (lids & (unit @ g.gaze > 0.0) & (gap < 0.5 * LID_REACH_MM)) | inside
+        delta[mine] = (LID_MM - gap[mine])[:, None] * unit[mine]
+        fixed |= mine
+        info["set"] += int(mine.sum())
+        info["inside_before"] += int((gap < 0).sum())
+    if not fixed.any():
+        return vertices, info
+    field_ = delta.copy()
+    for _ in range(LID_RINGS):
+        field_ = LID_DECAY * (mean @ field_)
+        field_[fixed] = delta[fixed]
+    info["max_moved_mm"] = round(float(np.linalg.norm(field_, axis=1).max()), 2)
+    return vertices + field_, info
+
+
 @dataclass
 class Posed:
     """A head with an expression: its vertices and what posing it did."""
@@ -299,6 +345,7 @@ class Poser:
     - **The neck and the back of the head stay put**: every move fades to nothing over STILL_RAMP_MM from the
       regions that make faces (the captures move the neck and ears by ~1 mm; a head turned in a portrait would
       not).
+    - **The eyelids rest on the eyes** (`globes`, :func:`rest_lids`), open or closed as the shapes move them.
     - **No skin enters the bone**: with a :class:`BoneGuard`, every vertex (the neck region aside, as in the skin
       check) closer than CLEARANCE_MM to the posed skull is pushed out along the bone's normal, its neighbours
       following over a few rings (three rounds).
@@ -306,8 +353,10 @@ class Poser:
 
     def __init__(self, head: Mesh, maps: np.ndarray, expressions: Expressions, region: np.ndarray,
                  region_names: dict[int, str], template_vertices: np.ndarray, hinge: Hinge | None = None,
-                 guard: BoneGuard | None = None):  # fmt: skip
+                 guard: BoneGuard | None = None, globes: list[Globe] | None = None):  # fmt: skip
         self.head, self.maps, self.ex, self.hinge, self.guard = head, maps, expressions, hinge, guard
+        self.globes = list(globes or [])
+        self.lids = np.isin(region, [c for c, name in region_names.items() if name == "eyelids"])
         n = len(head.vertices)
         self.mean = _one_ring_mean(head.faces, n)
         codes = [c for c, name in region_names.items() if name in MOVING_REGIONS]
@@ -335,8 +384,10 @@ class Poser:
         return {"angle": angle, "share": share, "rest": d - turned,
                 "chin_rest_mm": float(np.median(np.linalg.norm((d - turned)[chin], axis=1)))}
 
-    def pose(self, weights: dict[str, float]) -> Posed:
-        """The head with the shapes' `weights` (:meth:`Expressions.shape_weights`)."""
+    def pose(self, weights: dict[str, float], *, clear_bone: bool = True) -> Posed:
+        """The head with the shapes' `weights` (:meth:`Expressions.shape_weights`); the skin kept out of the bone
+        if the poser has a :class:`BoneGuard` and `clear_bone` (the workstation's sliders skip it while they
+        move: about a second a pose)."""
         x = self.head.vertices
         rest = {s: w for s, w in weights.items() if not (self.jaw is not None and s == JAW_SHAPE)}
         moved = carried(self.maps, self.ex.displacement(rest))
@@ -353,7 +404,9 @@ class Poser:
         elif weights.get(JAW_SHAPE):
             info["jaw"] = {"hinge": "none (no condyles): the template's own jaw motion, carried"}
         posed = x + self.still[:, None] * moved
-        if self.guard is not None:
+        if self.globes:
+            posed, info["eyelids"] = rest_lids(posed, self.lids, self.globes, self.mean)
+        if self.guard is not None and clear_bone:
             posed, info["bone"] = self._clear(posed, jaw_angle)
         return Posed(posed, info)
 

@@ -25,12 +25,13 @@ from facerecon.fitting.expressions import (
     PRESETS,
     BoneGuard,
     ExpressionError,
+    Globe,
     Hinge,
     Poser,
     jacobians,
     shipped_expressions,
 )
-from facerecon.fitting.eyes import Eye, place_eyes
+from facerecon.fitting.eyes import EYE_RADIUS_MM, Eye, place_eyes
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
 from facerecon.fitting.reconstruct import depth_uncertainty, fitted_map
 from facerecon.fitting.skull_atlas import load_atlas
@@ -362,13 +363,14 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
                       provenance=prov)  # fmt: skip
     write_markups(result.skin_targets, out / "skin_targets.mrk.json", name="skin targets", provenance=prov)
     files["skin_targets.mrk.json"] = "skin targets (catalogue ids) after depths, extra landmarks and hints"
-    hinge = case_hinge(case)
-    warp, linear = write_warp_state(result, out, hinge)
-    files[WARP_STATE] = ("the fit's last warp, the similarity's scale and rotation and the jaw's hinge (what "
-                         "`facerecon pose` needs)")  # fmt: skip
+    hinge, look = case_hinge(case), look or head_look(case)
+    globes = eye_globes(look.eyes)
+    warp, linear = write_warp_state(result, out, hinge, globes)
+    files[WARP_STATE] = ("the fit's last warp, the similarity's scale and rotation, the jaw's hinge and the eyes "
+                         "(what `facerecon pose` needs)")  # fmt: skip
     poser = head_poser(case, result.mesh, jacobians(warp, linear, result.aligned_template.vertices, result.mesh.faces),
-                       hinge)  # fmt: skip
-    files.update(write_textured(poser, template, look or head_look(case), out, comments))
+                       hinge, globes)  # fmt: skip
+    files.update(write_textured(poser, template, look, out, comments))
     if expressions:
         made = write_expressions(poser, expressions, out, comments, template)
         files.update({e["file"]: f"the fitted head with expression {n}, the vertex order of reconstruction.ply"
@@ -395,9 +397,22 @@ def case_hinge(case: Case) -> Hinge | None:
                          "through its registration to this skull)")  # fmt: skip
 
 
-def head_poser(case: Case, mesh: Mesh, maps: np.ndarray, hinge: Hinge | None) -> Poser:
+def eye_globes(eyes: list[Eye]) -> list[Globe]:
+    """The eyeballs as the lids see them."""
+    return [Globe(e.centre, EYE_RADIUS_MM, (e.apex - e.centre) / np.linalg.norm(e.apex - e.centre)) for e in eyes]
+
+
+def case_globes(case: Case) -> list[Globe]:
+    """The eyeballs this case's skull places (:func:`head_look`'s, without making the texture)."""
+    frame = {k: np.asarray(v, float) for k, v in case.reconstruction.extra["head_frame"].items()}
+    eyes, _ = place_eyes(case.reconstruction.skull_landmarks, frame["left"], frame["anterior"], frame["superior"])
+    return eye_globes(eyes)
+
+
+def head_poser(case: Case, mesh: Mesh, maps: np.ndarray, hinge: Hinge | None,
+               globes: list[Globe] | None = None) -> Poser:  # fmt: skip
     """The :class:`Poser` of a fitted head: with the case's skull (and CT, if read) as its :class:`BoneGuard`
-    when the case has its registration, the jaw about `hinge`."""
+    when the case has its registration, the jaw about `hinge`, the lids resting on `globes`."""
     template = case.template
     guard = None
     if hinge is not None and case.skull_registration is not None:
@@ -406,17 +421,21 @@ def head_poser(case: Case, mesh: Mesh, maps: np.ndarray, hinge: Hinge | None) ->
         guard = BoneGuard(skull, mandible_faces(skull, load_atlas(), reg), hinge, volume=volume,
                           bone_level=case.surfaces.thresholds.bone if volume is not None else None)  # fmt: skip
     return Poser(mesh, maps, shipped_expressions(len(mesh.vertices)), template.region, template.region_names,
-                 template.mesh.vertices, hinge, guard)  # fmt: skip
+                 template.mesh.vertices, hinge, guard, globes)  # fmt: skip
 
 
-def write_warp_state(result, out: Path, hinge: Hinge | None = None) -> tuple[ThinPlateWarp, np.ndarray]:
+def write_warp_state(result, out: Path, hinge: Hinge | None = None,
+                     globes: list[Globe] | None = None) -> tuple[ThinPlateWarp, np.ndarray]:  # fmt: skip
     """``warp_state.npz``: the fit's last warp (pairs and smoothing) from the aligned template, the similarity's
-    linear part and the jaw's `hinge` (if known); returns the warp and the linear part."""
+    linear part, the jaw's `hinge` (if known) and the eyes' `globes`; returns the warp and the linear part."""
     warp, linear = fitted_map(result)
     smoothing = warp.smoothing if warp.smoothing is not None else np.zeros(len(warp.source))
     buf = io.BytesIO()
     extra = ({"hinge_centre": hinge.centre, "hinge_axis": hinge.axis, "hinge_source": np.array(hinge.source)}
              if hinge is not None else {})  # fmt: skip
+    if globes:
+        extra.update(globe_centres=np.array([g.centre for g in globes]), globe_gazes=np.array([g.gaze for g in globes]),
+                     globe_radii=np.array([g.radius for g in globes]))  # fmt: skip
     np.savez_compressed(buf, pair_names=np.array(result.pair_names), pairs_source=warp.source,
                         pairs_target=warp.target, smoothing=smoothing, linear=linear,
                         aligned_template=result.aligned_template.vertices, **extra)  # fmt: skip
@@ -468,7 +487,10 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
     mtl = ["# facerecon reconstruction material", "newmtl skin", "Ka 0 0 0", "Kd 1 1 1", "Ks 0.05 0.05 0.05",
            "Ns 20", "d 1", "illum 2", "map_Kd reconstruction_texture.png"]  # fmt: skip
     atomic_write_bytes(out / "reconstruction.mtl", [("\n".join(mtl) + "\n").encode()])
-    targets = {n: poser.pose(ex.shape_weights(n)).vertices - mesh.vertices for n in PRESETS if n != "neutral"}
+    # The viewers' head is the presented one: neutral, posed as the expressions are (the lids on the eyes, the skin
+    # out of the bone), the presets' morph targets relative to it.
+    shown = poser.pose({}).vertices
+    targets = {n: poser.pose(ex.shape_weights(n)).vertices - shown for n in PRESETS if n != "neutral"}
     files: dict[str, str] = {}
     if eyes:
         offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
@@ -479,14 +501,18 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
         files["eyes.ply"] = ("the eyeballs in this skull's orbits (" + ", ".join(e.side for e in eyes) + "), LPS mm, "
                              "vertex colours" + "".join(f"; {n}" for n in notes))  # fmt: skip
     gl_eyes = [GltfMesh(f"eye_{e.side}", e.mesh, colour=(1.0, 1.0, 1.0), vertex_colours=e.colours) for e in eyes]
-    write_glb(out / "reconstruction.glb", [GltfMesh("skin", mesh, texture_uv(template), template.face_uv,
-                                                    png.getvalue(), targets=targets), *gl_eyes],
+    skin = GltfMesh("skin", Mesh(shown, mesh.faces), texture_uv(template), template.face_uv, png.getvalue(),
+                    targets=targets)
+    write_glb(out / "reconstruction.glb", [skin, *gl_eyes],
               centre=mesh.vertices.mean(0),
               extras={"comments": comments, "frame": "glTF: +Y = superior, +Z = anterior, metres, about the head's "
                       "centre (LPS mm at the head's centre: " + ", ".join(f"{x:.2f}" for x in mesh.vertices.mean(0))
                       + ")", "colours_hsv": dataclasses.asdict(colours), "expressions_version": ex.version,
+                      "skin": "the neutral head as the expressions present it (reconstruction.ply with the lids "
+                      "resting on the eyes and the skin out of the bone)",
                       "morph_targets": "the expression presets, posed as reconstruction_NAME.ply is (the fit's "
-                      "Jacobian, the jaw about this skull's hinge, the neck still, the skin out of the bone)",
+                      "Jacobian, the jaw about this skull's hinge, the neck still, the lids on the eyes, the skin out "
+                      "of the bone), relative to the neutral skin",
                       "eyes": {e.side: {"centre_lps_mm": e.centre.round(2).tolist(),
                                         "corneal_apex_lps_mm": e.apex.round(2).tolist()} for e in eyes},
                       "eye_notes": notes})  # fmt: skip
@@ -497,9 +523,9 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
             + ")"}  # fmt: skip
 
 
-def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray, Hinge | None]:
-    """The warp, the similarity's linear part, the aligned template's vertices and the jaw's hinge (None if the
-    fit had none) a reconstruction folder keeps."""
+def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray, Hinge | None, list[Globe]]:
+    """The warp, the similarity's linear part, the aligned template's vertices, the jaw's hinge (None if the fit
+    had none) and the eyes a reconstruction folder keeps."""
     path = folder / WARP_STATE
     if not path.is_file():
         raise ExpressionError(f"{folder}: no {WARP_STATE} (made by facerecon reconstruct since expressions "
@@ -509,7 +535,10 @@ def read_warp_state(folder: Path) -> tuple[ThinPlateWarp, np.ndarray, np.ndarray
                              smoothing=st["smoothing"])  # fmt: skip
         hinge = (Hinge(st["hinge_centre"], st["hinge_axis"], str(st["hinge_source"])) if "hinge_axis" in st.files
                  else None)  # fmt: skip
-        return warp, st["linear"], st["aligned_template"], hinge
+        globes = ([Globe(c, float(r), g) for c, g, r in
+                   zip(st["globe_centres"], st["globe_gazes"], st["globe_radii"], strict=True)]
+                  if "globe_centres" in st.files else [])  # fmt: skip
+        return warp, st["linear"], st["aligned_template"], hinge, globes
 
 
 def write_expressions(poser: Poser, expressions: dict[str, dict[str, float]], out: Path, comments: list[str],

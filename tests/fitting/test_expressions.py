@@ -224,3 +224,29 @@ def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, templat
                                                                          - poser.head.vertices[vertex], axis=1))]
     s, _ = guard.signed(np.array([skull_g - 3.0 * n, skull_g + 5.0 * n]))
     assert s[0] < 0 < s[1], s
+
+
+def test_the_lids_rest_on_the_eyeballs(fitted, template):
+    """On the sample's fitted head with a globe where its left eye would be: the lid skin in front of it within
+    half of LID_REACH_MM comes to LID_MM off it, none is left inside, the skin near follows less and the far skin
+    (the back of the head) not at all."""
+    from facerecon.fitting.expressions import LID_MM, LID_REACH_MM, Globe, _one_ring_mean, rest_lids
+
+    result, _, _ = fitted
+    head = result.mesh
+    lids = template.region_mask("eyelids")
+    frame = {k: np.asarray(v) for k, v in result.extra["head_frame"].items()}
+    left = lids & ((head.vertices - head.vertices[lids].mean(0)) @ frame["left"] > 0)
+    centre = head.vertices[left].mean(0) - 10.0 * frame["anterior"]  # lids ~1-2 mm in front of a 12 mm globe
+    globe = Globe(centre, 12.0, frame["anterior"])
+    mean = _one_ring_mean(head.faces, len(head.vertices))
+    before = np.linalg.norm(head.vertices - centre, axis=1) - globe.radius
+    out, info = rest_lids(head.vertices, lids, [globe], mean)
+    after = np.linalg.norm(out - centre, axis=1) - globe.radius
+    front = ((head.vertices - centre) @ frame["anterior"]) > 0
+    set_ = (lids & front & (before < 0.5 * LID_REACH_MM)) | (before < 0.5 * LID_MM)
+    assert info["inside_before"] > 0 and set_.sum() > 20
+    np.testing.assert_allclose(after[set_], LID_MM, atol=1e-9)
+    assert after.min() > 0.0  # no skin inside the eyeball (the skin following the lids may come nearer than LID_MM)
+    scalp = template.region_mask("scalp")
+    assert np.array_equal(out[scalp], head.vertices[scalp])
