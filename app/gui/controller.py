@@ -15,13 +15,16 @@ import numpy as np
 from PyQt6.QtCore import QObject, QTimer, pyqtSignal
 from PyQt6.QtGui import QUndoCommand, QUndoStack
 
+from facerecon.fitting.expressions import jacobians
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_fcsv, read_markups, write_fcsv, write_markups
-from facerecon.session import Cancelled, CancelToken, Case, FaceReconError, load_case, save_case, steps
+from facerecon.fitting.reconstruct import fitted_map
+from facerecon.session import Cancelled, CancelToken, Case, FaceReconError, load_case, records, save_case, steps
 from facerecon.session.case import Landmark, TableChoice
 from facerecon.session.folder import is_case_folder
 from facerecon.session.provenance import sha256_file
 from facerecon.session.records import described_landmarks
+from facerecon.session.steps import StepError
 from facerecon.volume.sample import MeshSections
 
 
@@ -39,6 +42,7 @@ class CaseController(QObject):
     landmarksChanged = pyqtSignal()
     guidesChanged = pyqtSignal()
     reconstructionChanged = pyqtSignal()
+    expressionChanged = pyqtSignal()
     comparisonChanged = pyqtSignal()
     busyChanged = pyqtSignal(bool)
     progress = pyqtSignal(float, str)
@@ -64,6 +68,12 @@ class CaseController(QObject):
         self._autosave.setInterval(200)
         self._autosave.timeout.connect(self.save_now)
         self.last_step_s: dict[str, float] = {}
+        # The expression shown on the fitted head (shape weights; {} = the fit as it is) and its pose.
+        self.expression: dict[str, float] = {}
+        self.posed = None
+        self._poser: tuple[tuple, object] | None = None  # ((the fit, the registration) it is for, its Poser)
+        # Connected first, so the views see the new fit already posed (live refits skip the bone guard: ~1 s).
+        self.reconstructionChanged.connect(lambda: self._repose(clear_bone=False))
 
     # --- opening --------------------------------------------------------------------------------------------
     def open(self, path: str | Path, *, case_dir: str | Path | None = None, landmarks: str | Path | None = None,
@@ -170,6 +180,9 @@ class CaseController(QObject):
             self.reconstructionChanged.emit()
         if name == "evaluate":
             self.comparisonChanged.emit()
+        if name == "register" and self.expression:
+            self._repose(clear_bone=True)
+            self.expressionChanged.emit()
         self.progress.emit(1.0, f"{name}: done")
         self.schedule_save()
         self._next()
@@ -350,6 +363,54 @@ class CaseController(QObject):
             self.failed.emit(f"autosave failed: {exc}", traceback.format_exc())
             return
         self.saved.emit(str(self.case_dir))
+
+
+    # --- expressions ----------------------------------------------------------------------------------------
+    def poser(self):
+        """The :class:`~facerecon.fitting.expressions.Poser` of the current fit (made once per fit, ~1 s: the
+        fit's Jacobians, the jaw's hinge, the skull as the bone guard)."""
+        r = self.case.reconstruction
+        if r is None:
+            raise StepError("no reconstruction yet: the expressions move the fitted head")
+        key = (r, self.case.skull_registration)
+        if self._poser is None or any(a is not b for a, b in zip(self._poser[0], key, strict=True)):
+            warp, linear = fitted_map(r)
+            maps = jacobians(warp, linear, r.aligned_template.vertices, r.mesh.faces)
+            self._poser = (key, records.head_poser(self.case, r.mesh, maps, records.case_hinge(self.case),
+                                                   records.case_globes(self.case)))
+        return self._poser[1]
+
+    def _registered(self) -> bool:
+        made_for, _ = self.case.skull_registration or (None, None)
+        return self.case.surfaces is not None and made_for is self.case.surfaces.skull
+
+    def set_expression(self, weights: dict[str, float], *, clear_bone: bool = True) -> None:
+        """Show the fitted head with the shapes' `weights` ({}: as fitted); the skin is kept out of the bone
+        unless `clear_bone` is off (while a slider moves)."""
+        self.expression = dict(weights)
+        if self.expression and self.case.reconstruction is not None and not self._registered() \
+                and "register" not in [self.busy, *(n for n, _ in self._queue)]:
+            # A case read back from its folder has its skull but not the registration that finds the condyles
+            # and the mandible: made once, off the GUI thread; the head is posed again when it is there.
+            self.enqueue("register", steps.register)
+        self.posed = (self.poser().pose(self.expression, clear_bone=clear_bone)
+                      if self.expression and self.case.reconstruction is not None else None)  # fmt: skip
+        self.expressionChanged.emit()
+
+    def _repose(self, *, clear_bone: bool) -> None:
+        if self.case.reconstruction is None:
+            self.posed = None
+        elif self.expression:
+            self.posed = self.poser().pose(self.expression, clear_bone=clear_bone)
+
+    def shown_head(self) -> np.ndarray | None:
+        """The fitted head's vertices as shown: posed with the expression, if one is set."""
+        r = self.case.reconstruction
+        if r is None:
+            return None
+        if self.posed is not None and len(self.posed.vertices) == len(r.mesh.vertices):
+            return self.posed.vertices
+        return r.mesh.vertices
 
 
 class _LandmarkEdit(QUndoCommand):

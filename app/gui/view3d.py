@@ -13,6 +13,7 @@ from pyvistaqt import QtInteractor
 
 from facerecon.fitting.evaluate import COLOUR_LIMIT_MM, error_colours
 from facerecon.render import BONE_RGB, SKIN_RGB, VIEWS, centre_radius, set_view, to_pyvista
+from facerecon.volume.mesh import Mesh
 
 from .controller import CaseController
 from .slice_view import confidence_colour
@@ -50,6 +51,7 @@ class View3D(QWidget):
         controller.surfacesChanged.connect(self.rebuild)
         controller.caseOpened.connect(self.rebuild)
         controller.reconstructionChanged.connect(self.update_reconstruction)
+        controller.expressionChanged.connect(self.update_reconstruction)
         controller.comparisonChanged.connect(self.update_reconstruction)
         controller.landmarksChanged.connect(self.update_landmarks)
         controller.guidesChanged.connect(self.update_landmarks)
@@ -102,9 +104,10 @@ class View3D(QWidget):
                 self.actors["reconstruction"] = self._add(
                     poly, scalars="rgb", rgb=True, smooth_shading=True, specular=0.15, name="reconstruction",
                     pickable=False)
-            else:
-                poly.points = r.mesh.vertices
-                poly.point_data["Normals"] = r.mesh.vertex_normals()
+            shown = self.ctl.shown_head()
+            if not np.array_equal(poly.points, shown):
+                poly.points = shown
+                poly.point_data["Normals"] = Mesh(shown, r.mesh.faces).vertex_normals()
             self._colour_reconstruction()
         self.update_needles(render=False)
         self.update_layers(render=render)

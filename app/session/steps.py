@@ -19,7 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from facerecon.fitting.autolandmarks import Detection, DetectOptions, FieldOfView, LandmarkError, detect_landmarks
+from facerecon.fitting.autolandmarks import (
+    Detection,
+    DetectOptions,
+    FieldOfView,
+    LandmarkError,
+    Registration,
+    detect_landmarks,
+    register_atlas,
+)
 from facerecon.fitting.evaluate import evaluate as evaluate_surfaces
 from facerecon.fitting.evaluate import measured_depths, summary, true_depths
 from facerecon.fitting.geometry import ClosestPoint
@@ -100,6 +108,21 @@ def _skull_proper(case: Case, surfaces: Surfaces, *, progress: Progress | None =
                               "vertices": len(skull.vertices), "area_mm2": round(skull.area(), 1)}  # fmt: skip
     case.skull_registration = (skull, reg)
     return surfaces
+
+
+def register(case: Case, *, progress: Progress | None = None, cancel: CancelToken | None = None) -> Registration:
+    """The reference skull registered to the case's skull (what tells the mandible and its condyles apart): the
+    extraction's, or made again for a skull read back from a case folder (~10 s)."""
+    surfaces = extract(case, progress=progress, cancel=cancel)
+    made_for, reg = case.skull_registration or (None, None)
+    if reg is not None and made_for is surfaces.skull:
+        return reg
+    t0 = time.perf_counter()
+    reg = register_atlas(load_atlas(), surfaces.skull, DetectOptions(axes_known=case.axes_known),
+                         progress=monitor(progress, cancel))  # fmt: skip
+    case.skull_registration = (surfaces.skull, reg)
+    _timed(case, "register", t0)
+    return reg
 
 
 def detect(case: Case, *, progress: Progress | None = None, cancel: CancelToken | None = None,

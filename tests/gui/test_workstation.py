@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from PyQt6.QtCore import QPoint, QPointF, Qt, QTimer
 from PyQt6.QtGui import QWheelEvent
-from PyQt6.QtWidgets import QApplication, QMessageBox
+from PyQt6.QtWidgets import QApplication, QMessageBox, QPushButton
 
 from facerecon.resources import resource_path
 from facerecon.session import load_case, save_case
@@ -46,7 +46,7 @@ def test_the_window_shows_the_case(window):
     case = window.ctl.case
     assert case.surfaces is not None and case.reconstruction is not None
     assert set(window.modules) >= {"landmarks", "fitting", "comparison", "report"}
-    assert [window.tabs.tabText(i) for i in range(4)] == ["Landmarks", "Fitting", "Comparison", "Report"]
+    assert [window.tabs.tabText(i) for i in range(5)] == ["Landmarks", "Fitting", "Expression", "Comparison", "Report"]
     # The slice views show the CT through the cursor, with the three contours.
     for view in window.views.values():
         image, sl = view.current_slice()
@@ -249,7 +249,7 @@ def test_a_module_registered_by_entry_point_appears(qapp, tmp_path, monkeypatch)
     w = MainWindow()
     try:
         titles = [w.tabs.tabText(i) for i in range(w.tabs.count())]
-        assert titles == ["Landmarks", "Fitting", "Comparison", "Report", "Extra (test)"]
+        assert titles == ["Landmarks", "Fitting", "Expression", "Comparison", "Report", "Extra (test)"]
     finally:
         w.close()
 
@@ -500,3 +500,39 @@ def test_the_face_model_combo_refits_with_and_without_the_prior(window, qtbot):
         assert ctl.wait(120)
     assert ctl.case.reconstruction.face_model == {"model": "none"} and "face model" not in panel.info.text()
     np.testing.assert_allclose(ctl.case.reconstruction.mesh.vertices, without, atol=1e-9)
+
+
+def test_the_expression_sliders_move_the_head_in_the_3d_view(window, qtbot, tmp_path):
+    """The expression panel: the AU12 slider driven from the keyboard pulls the mouth corners of the head in the
+    3D view (>= 3 mm) with the skin kept out of the bone; the surprise preset opens the jaw about the skull's
+    condyles; the posed head saves as a PLY in the fit's vertex order; Neutral gives the fit back."""
+    from facerecon.fitting.template import load_template
+    from facerecon.volume.mesh import read_ply
+
+    panel, ctl = window.modules["expression"], window.ctl
+    poly = window.view3d.meshes["reconstruction"]
+    fitted = ctl.case.reconstruction.mesh.vertices.copy()
+    template = load_template()
+    corners = [int(np.argmin(np.linalg.norm(template.mesh.vertices - template.landmarks[n], axis=1)))
+               for n in ("ch_L", "ch_R")]  # fmt: skip
+    try:
+        slider = panel.sliders["AU12"]
+        slider.setFocus()
+        qtbot.keyClick(slider, Qt.Key.Key_End)
+        assert slider.value() == 100
+        assert ctl.wait(120)  # a case read back from its folder registers its skull first (the condyles)
+        moved = np.linalg.norm(np.asarray(poly.points) - fitted, axis=1)
+        assert min(moved[corners]) >= 3.0, moved[corners]
+        assert "kept 0.5 mm out of the bone" in panel.info.text()
+        assert ctl.expression == {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0}
+        panel.preset.setCurrentText("surprise")
+        assert panel.sliders["AU27"].value() == 40 and panel.sliders["AU12"].value() == 0
+        assert "jaw opened" in panel.info.text() and "condyles" in panel.info.text()
+        panel.write(tmp_path / "surprise.ply")
+        saved = read_ply(tmp_path / "surprise.ply")
+        assert np.array_equal(saved.faces, ctl.case.reconstruction.mesh.faces)
+        np.testing.assert_allclose(saved.vertices, ctl.posed.vertices, atol=1e-3)  # float32 in the file
+    finally:
+        neutral = [b for b in panel.widget.findChildren(QPushButton) if b.text() == "Neutral"][0]
+        qtbot.mouseClick(neutral, Qt.MouseButton.LeftButton)
+    assert ctl.posed is None and np.array_equal(np.asarray(poly.points), fitted)
