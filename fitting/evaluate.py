@@ -9,6 +9,7 @@ counts positive), so both directions read alike.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -212,6 +213,18 @@ def evaluate(recon: Mesh, truth: Mesh, skull_landmarks: LandmarkSet) -> Evaluati
 
 #: A skin hit farther than this along a depth direction is not this landmark's skin (the ray left the face).
 MAX_DEPTH_MM = 80.0
+
+
+def depths_along(skin: Mesh) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """A function giving, for skull points (N, 3) and their depth directions (N, 3), the distance to the first
+    hit on `skin` (mm; NaN where none within MAX_DEPTH_MM), as :func:`measured_depths` measures the landmarks'."""
+    caster = RayCaster(skin)
+
+    def along(points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        hits = caster.first_hit(points, directions)
+        return np.where(hits.hit & (hits.distance < MAX_DEPTH_MM), hits.distance, np.nan)
+
+    return along
 
 
 def measured_depths(skull_landmarks: LandmarkSet, normals: dict[str, Any], skin: Mesh) -> dict[str, float | None]:

@@ -342,11 +342,21 @@ def reconstruct(
     # cranium, along the mandible) hold the head's shape where the named landmarks are few.
     frame = head_frame(landmarks.subset(ids))
     pts, arc_notes, n_e, q_e = None, [], np.zeros((0, 3)), np.zeros((0, 3))
+    measured_e = None  # with perfect depths: which extra landmarks' depths are this CT's
     if options.extra_landmarks:
         pts, arc_notes = extra_skull_points(ctx.caster, dict(zip(ids, s, strict=True)),
                                             dict(zip(ids, d, strict=True)), frame, ctx.skull)  # fmt: skip
         if len(pts.names):
             n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
+            along = getattr(table, "along", None)
+            if along is not None:
+                # Perfect depths (validation only): every depth the fit uses is this CT's, the arcs' too (their
+                # interpolated depths cost ~10 points within 2.5 mm on both development heads).
+                measured = along(pts.points_lps, n_e)
+                measured_e = np.isfinite(measured)
+                pts = dataclasses.replace(pts, depth_mm=np.where(measured_e, measured, pts.depth_mm))
+                notes.append(f"extra landmarks: {int(np.isfinite(measured).sum())} of {len(measured)} depths "
+                             "measured on this CT (validation only), the rest interpolated")  # fmt: skip
             q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
     timings["extra_points"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -391,7 +401,10 @@ def reconstruct(
             for k, name in enumerate(pts.names):
                 extra_info["points"].append({"name": name, "arc": pts.arcs[k], "used": bool(ok[k]),
                                              "skull_lps_mm": pts.points_lps[k].round(2).tolist(),
-                                             "depth_mm": round(float(pts.depth_mm[k]), 2)})  # fmt: skip
+                                             "depth_mm": round(float(pts.depth_mm[k]), 2),
+                                             "depth_source": "interpolated along the arc" if measured_e is None
+                                             or not measured_e[k] else "measured on this CT's skin along the "
+                                             "fit's depth direction (validation only)"})  # fmt: skip
             if np.any(~ok):
                 notes.append(f"extra landmarks: {int((~ok).sum())} of {len(ok)} had no usable skin partner")
             src = np.vstack([p, p_e[ok]])

@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import csv
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from facerecon.resources import resource_path
 from facerecon.volume.errors import FaceReconError
@@ -104,6 +107,9 @@ class MeasuredDepths(DepthTable):
 
     measured: dict[str, float | None] = field(default_factory=dict)
     base: DepthTable | None = None
+    #: The same measurement for any other depth rays the fit casts (the extra landmarks on the arcs, §4.2):
+    #: ``along(points (N, 3), directions (N, 3)) -> (N,) mm``, NaN where a ray meets no skin.
+    along: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
 
     @property
     def single_column(self) -> bool:

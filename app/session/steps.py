@@ -28,8 +28,8 @@ from facerecon.fitting.autolandmarks import (
     detect_landmarks,
     register_atlas,
 )
+from facerecon.fitting.evaluate import depths_along, measured_depths, summary, true_depths
 from facerecon.fitting.evaluate import evaluate as evaluate_surfaces
-from facerecon.fitting.evaluate import measured_depths, summary, true_depths
 from facerecon.fitting.geometry import ClosestPoint
 from facerecon.fitting.hints import Guides
 from facerecon.fitting.reconstruct import Reconstruction, ReconstructionError, depth_directions, reconstruct
@@ -210,7 +210,7 @@ def depth_table(case: Case, ctx, landmarks, *, from_ct: bool | None = None) -> D
     names = [n for n in landmarks.names if n in landmarks]
     directions = depth_directions(ctx, options, names, np.array([landmarks[n] for n in names]))
     measured = measured_depths(landmarks, dict(zip(names, directions, strict=True)), case.surfaces.skin)
-    return MeasuredDepths("ct-measured", {}, {}, measured=measured, base=table)
+    return MeasuredDepths("ct-measured", {}, {}, measured=measured, base=table, along=depths_along(case.surfaces.skin))
 
 
 def refit(case: Case, landmark: str | None = None, skull_point_lps: np.ndarray | None = None, *,
@@ -306,8 +306,9 @@ def evaluate(case: Case, *, progress: Progress | None = None, cancel: CancelToke
 
 
 DECOMPOSITION_NOTE = ("the same landmarks, directions and fit with the table's depths and with the depths measured "
-                      "on this CT: the perfect-depth error is the method's (the shape between the landmarks), the "
-                      "difference is the table's")
+                      "on this CT (at the named landmarks and at the extra ones on the arcs): the perfect-depth "
+                      "error is the method's (the shape between the landmarks), the difference is the depths' (the "
+                      "table's, and the arcs' interpolation of it)")
 
 
 def decomposition(table: dict, perfect: dict) -> dict:

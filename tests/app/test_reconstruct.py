@@ -248,8 +248,15 @@ def test_perfect_depths_put_the_targets_on_this_ct_s_skin_and_say_so(sample_fit,
     names = [n for n in measured if n not in ("sd", "id")]
     d, _, _ = ClosestPoint(sample_fit["surfaces"].skin).query(np.array([record["skin_targets"][n] for n in names]))
     assert d.max() < 0.05, dict(zip(names, d.round(3), strict=True))
+    # The extra landmarks' depths too (paper §4.2: interpolated along their arcs otherwise): most rays meet the
+    # skin (measured 42 of 52 on the sample, 51 of 51 on rt-head-chus082); the rest keep the interpolated depth.
+    points = record["extra_landmarks"]["points"]
+    own = [p for p in points if p["depth_source"].startswith("measured on this CT")]
+    assert len(own) >= 0.7 * len(points), [p["depth_source"] for p in points]
+    assert any("depths measured on this CT (validation only)" in n for n in record["notes"])
     # The table's depths on this obese cadaver are far too thin; its own depths bring the face to the skin.
-    # Measured 60.4 % with the face prior (63.5 % without; the table F normal: ~25 %).
+    # Measured 60.4 % with the face prior (63.5 % without; the table F normal: ~25 %) before the extra landmarks'
+    # depths were measured too.
     assert record["versus_true_skin"]["within_2_5mm_pct"] > 50
     assert main(["evaluate", str(out)]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
