@@ -70,6 +70,7 @@ STILL_RAMP_MM = 30.0
 PUSH_RINGS = 20
 PUSH_DECAY = 0.95
 PUSH_DEPTH_MM = 2.0
+PUSH_ROUNDS = 3
 #: Skin kept this far outside the bone in every expression (pushed out along the bone's normal where it is not).
 CLEARANCE_MM = 0.5
 #: The eyelids rest on the eyeballs: lid skin within half of LID_REACH_MM of a globe's front is set LID_MM off its
@@ -348,7 +349,7 @@ class Poser:
     - **The eyelids rest on the eyes** (`globes`, :func:`rest_lids`), open or closed as the shapes move them.
     - **No skin enters the bone**: with a :class:`BoneGuard`, every vertex (the neck region aside, as in the skin
       check) closer than CLEARANCE_MM to the posed skull is pushed out along the bone's normal, its neighbours
-      following over a few rings (three rounds).
+      following over a few rings (PUSH_ROUNDS rounds).
     """
 
     def __init__(self, head: Mesh, maps: np.ndarray, expressions: Expressions, region: np.ndarray,
@@ -414,7 +415,7 @@ class Poser:
         before = None
         start = posed
         pushed = np.zeros(len(posed), bool)
-        for _ in range(3):
+        for _ in range(PUSH_ROUNDS):
             s, n = self.guard.signed(posed, jaw_angle)
             close = (s < CLEARANCE_MM) & (s > -PUSH_DEPTH_MM) & ~self.neck
             if before is None:
