@@ -254,34 +254,36 @@ class BoneGuard:
         self.closest = {k: ClosestPoint(m) for k, m in self.parts.items() if len(m.faces)}
         self.hinge, self.volume, self.bone_level = hinge, volume, bone_level
 
-    def signed(self, points: np.ndarray, jaw_angle: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    def signed(self, points: np.ndarray, jaw_angle: float = 0.0, *,
+               normals_within_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """Per point, the signed distance to the skull posed with the jaw at `jaw_angle` (radians; < 0 inside the
-        bone) and the outward unit normal of the bone there (N, 3)."""
+        bone) and, where that is under `normals_within_mm`, the outward unit normal of the bone there (N, 3;
+        zero elsewhere)."""
         points = np.atleast_2d(points)
-        at = {"cranium": points}
-        if "mandible" in self.closest:
-            at["mandible"] = (self.hinge.rotate(points, -jaw_angle) if self.hinge is not None and jaw_angle
-                              else points)  # fmt: skip
-        found = {k: self.closest[k].signed(q) for k, q in at.items() if k in self.closest}
+        turned = self.hinge is not None and bool(jaw_angle)
+        at = {"cranium": points, "mandible": self.hinge.rotate(points, -jaw_angle) if turned else points}
+        found = {k: self.closest[k].signed(at[k]) for k in self.closest}
         dist = {k: np.abs(f[0]) for k, f in found.items()}
         out = np.full(len(points), np.inf)
-        normal = np.zeros((len(points), 3))
-        for k, (s, closest, _) in found.items():
-            other = [dist[o] for o in found if o != k]
+        part = np.full(len(points), "", dtype=object)
+        closest = np.zeros((len(points), 3))
+        for k, (s, nearest, _) in found.items():
             # The nearer part answers (at its own pose's point): the other's bone is elsewhere.
-            mine = dist[k] <= (np.minimum.reduce([dist[o] for o in found if o != k]) if other else np.inf)
+            mine = np.all([dist[k] <= dist[o] for o in found if o != k], axis=0) if len(found) > 1 else True
             if self.volume is not None and self.bone_level is not None:
                 ijk = self.volume.lps_to_index(at[k])
                 hu = ndimage.map_coordinates(self.volume.hu, ijk[:, ::-1].T, order=1, mode="constant",
                                              cval=float(self.volume.hu.min()))  # fmt: skip
-                inside = (hu >= self.bone_level) & (dist[k] <= BONE_REACH_MM)
-                s = np.where(inside, -dist[k], dist[k])
+                s = np.where((hu >= self.bone_level) & (dist[k] <= BONE_REACH_MM), -dist[k], dist[k])
             take = mine & (s < out)
-            if take.any():
-                n = smoothed_normals(self.parts[k], closest[take], radius_mm=3.0)
-                if k == "mandible" and self.hinge is not None and jaw_angle:
-                    n = self.hinge.rotate(n + self.hinge.centre, jaw_angle) - self.hinge.centre
-                out[take], normal[take] = s[take], n
+            out[take], part[take], closest[take] = s[take], k, nearest[take]
+        normal = np.zeros((len(points), 3))
+        for k in self.closest:
+            near = (part == k) & (out < normals_within_mm)
+            if near.any():
+                n = smoothed_normals(self.parts[k], closest[near], radius_mm=3.0)
+                normal[near] = self.hinge.rotate(n + self.hinge.centre, jaw_angle) - self.hinge.centre \
+                    if k == "mandible" and turned else n
         return out, normal
 
 

@@ -219,7 +219,7 @@ def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, templat
     # The guard's own test: a point pushed 5 mm into the vault is inside, 5 mm out of it is outside.
     _, _, _, guard = poser_parts
     vertex = _nearest(template, "g")
-    n = guard.signed(poser.head.vertices[vertex][None])[1][0]
+    n = guard.signed(poser.head.vertices[vertex][None], normals_within_mm=50.0)[1][0]
     skull_g = guard.parts["cranium"].vertices[np.argmin(np.linalg.norm(guard.parts["cranium"].vertices
                                                                          - poser.head.vertices[vertex], axis=1))]
     s, _ = guard.signed(np.array([skull_g - 3.0 * n, skull_g + 5.0 * n]))
