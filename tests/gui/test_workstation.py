@@ -524,7 +524,7 @@ def test_the_expression_sliders_move_the_head_in_the_3d_view(window, qtbot, tmp_
         moved = np.linalg.norm(np.asarray(poly.points) - fitted, axis=1)
         assert min(moved[corners]) >= 3.0, moved[corners]
         assert "kept 0.5 mm out of the bone" in panel.info.text()
-        assert ctl.expression == {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0}
+        assert ctl.expression == {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0} and panel.preset.currentText() == "custom"
         panel.preset.setCurrentText("surprise")
         assert panel.sliders["AU27"].value() == 40 and panel.sliders["AU12"].value() == 0
         assert "jaw opened" in panel.info.text() and "condyles" in panel.info.text()

@@ -27,6 +27,7 @@ from facerecon.volume.mesh import Mesh, write_ply
 from . import Module
 
 STEPS = 100  # a slider's positions from 0 to weight 1
+CUSTOM = "custom"  # what the preset box says once a slider is moved by hand
 
 
 def _au_key(au: str) -> tuple[int, str]:
@@ -44,7 +45,7 @@ class ExpressionModule(Module):
         layout = QVBoxLayout(w)
         top = QFormLayout()
         self.preset = QComboBox()
-        self.preset.addItems(list(PRESETS))
+        self.preset.addItems([*PRESETS, CUSTOM])
         self.preset.setToolTip("a preset sets the action units below (FACS: smile = AU6 + AU12, ...)")
         top.addRow("preset", self.preset)
         layout.addLayout(top)
@@ -90,6 +91,8 @@ class ExpressionModule(Module):
         return self.ex.shape_weights(au={au: s.value() / STEPS for au, s in self.sliders.items() if s.value()})
 
     def choose(self, preset: str) -> None:
+        if preset == CUSTOM:
+            return
         self._setting = True
         units = PRESETS.get(preset, {})
         for au, s in self.sliders.items():
@@ -99,6 +102,9 @@ class ExpressionModule(Module):
 
     def moved(self, *_) -> None:
         if not self._setting:
+            self.preset.blockSignals(True)
+            self.preset.setCurrentText(CUSTOM)
+            self.preset.blockSignals(False)
             # A drag (or the keyboard) moves the head at once; the bone guard waits for the release.
             self.apply(clear_bone=not any(s.isSliderDown() for s in self.sliders.values()))
 
