@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 from scipy.spatial import cKDTree
 
 from facerecon.resources import resource_path
@@ -38,7 +38,7 @@ from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 
 from .geometry import ClosestPoint, smoothed_normals
-from .reconstruct import BONE_REACH_MM, folded
+from .reconstruct import ct_signed, folded
 from .template import lps_document, require_files
 from .warp import ThinPlateWarp
 
@@ -215,6 +215,16 @@ def _one_ring_mean(faces: np.ndarray, n: int) -> sparse.csr_matrix:
     return sparse.diags(1.0 / np.asarray(adj.sum(1)).ravel()) @ adj
 
 
+def _spread(mean: sparse.csr_matrix, delta: np.ndarray, fixed: np.ndarray, rings: int, decay: float) -> np.ndarray:
+    """A displacement field that is `delta` on the `fixed` vertices and fades over `rings` rings of the mesh
+    around them (`mean`: :func:`_one_ring_mean`), each ring `decay` of the last."""
+    field_ = delta.copy()
+    for _ in range(rings):
+        field_ = decay * (mean @ field_)
+        field_[fixed] = delta[fixed]
+    return field_
+
+
 @dataclass(frozen=True)
 class Hinge:
     """The jaw's hinge axis: through `centre` (LPS mm), along the unit `axis` (right condyle -> left)."""
@@ -242,8 +252,8 @@ class Hinge:
 class BoneGuard:
     """The skull a posed head must stay out of: the cranium where it is, the mandible turned with the jaw.
 
-    The inside test is the CT's, as :func:`~facerecon.fitting.reconstruct.skin_skull_check` asks it (bone-valued
-    CT within BONE_REACH_MM of the skull surface), made per part: a point is in the cranium's bone where the
+    The inside test is the CT's, as :func:`~facerecon.fitting.reconstruct.skin_skull_check` asks it
+    (:func:`~facerecon.fitting.reconstruct.ct_signed`), made per part: a point is in the cranium's bone where the
     cranium is the nearer part and the CT there is bone; in the mandible's where, turned back by the jaw's angle,
     it is nearer the mandible and in bone there. Without the CT the sign of the distance to each part decides.
     """
@@ -271,10 +281,7 @@ class BoneGuard:
             # The nearer part answers (at its own pose's point): the other's bone is elsewhere.
             mine = np.all([dist[k] <= dist[o] for o in found if o != k], axis=0) if len(found) > 1 else True
             if self.volume is not None and self.bone_level is not None:
-                ijk = self.volume.lps_to_index(at[k])
-                hu = ndimage.map_coordinates(self.volume.hu, ijk[:, ::-1].T, order=1, mode="constant",
-                                             cval=float(self.volume.hu.min()))  # fmt: skip
-                s = np.where((hu >= self.bone_level) & (dist[k] <= BONE_REACH_MM), -dist[k], dist[k])
+                s = ct_signed(self.volume, self.bone_level, at[k], dist[k])
             take = mine & (s < out)
             out[take], part[take], closest[take] = s[take], k, nearest[take]
         normal = np.zeros((len(points), 3))
@@ -318,10 +325,7 @@ def rest_lids(vertices: np.ndarray, lids: np.ndarray, globes: list[Globe],
         info["inside_before"] += int((gap < 0).sum())
     if not fixed.any():
         return vertices, info
-    field_ = delta.copy()
-    for _ in range(LID_RINGS):
-        field_ = LID_DECAY * (mean @ field_)
-        field_[fixed] = delta[fixed]
+    field_ = _spread(mean, delta, fixed, LID_RINGS, LID_DECAY)
     info["max_moved_mm"] = round(float(np.linalg.norm(field_, axis=1).max()), 2)
     return vertices + field_, info
 
@@ -384,13 +388,12 @@ class Poser:
         for _ in range(5):
             share = self.mean @ share
         turned = self.hinge.rotate(x, share * angle) - x
-        return {"angle": angle, "share": share, "rest": d - turned,
-                "chin_rest_mm": float(np.median(np.linalg.norm((d - turned)[chin], axis=1)))}
+        return {"angle": angle, "share": share, "rest": d - turned}
 
     def pose(self, weights: dict[str, float], *, clear_bone: bool = True) -> Posed:
         """The head with the shapes' `weights` (:meth:`Expressions.shape_weights`); the skin kept out of the bone
         if the poser has a :class:`BoneGuard` and `clear_bone` (the workstation's sliders skip it while they
-        move: about a second a pose)."""
+        move: ~0.6 s a pose on the sample, against ~5 ms without)."""
         x = self.head.vertices
         rest = {s: w for s, w in weights.items() if not (self.jaw is not None and s == JAW_SHAPE)}
         moved = carried(self.maps, self.ex.displacement(rest))
@@ -421,22 +424,19 @@ class Poser:
             s, n = self.guard.signed(posed, jaw_angle)
             close = (s < CLEARANCE_MM) & (s > -PUSH_DEPTH_MM) & ~self.neck
             if before is None:
-                before = {"vertices_inside_bone": int(((s < 0) & ~self.neck).sum()),
-                          "max_depth_inside_bone_mm": round(float(max(0.0, -s[~self.neck].min(initial=0.0))), 2)}
+                before = self._inside(s)
             if not close.any():
                 break
             pushed |= close
             push = np.zeros_like(posed)
             push[close] = (CLEARANCE_MM - s[close])[:, None] * n[close]
-            field_ = push.copy()
-            for _ in range(PUSH_RINGS):
-                field_ = PUSH_DECAY * (self.mean @ field_)
-                field_[close] = push[close]
-            posed = posed + field_ * ~self.neck[:, None]
-        s, _ = self.guard.signed(posed, jaw_angle)
-        left = (s < 0) & ~self.neck
+            posed = posed + _spread(self.mean, push, close, PUSH_RINGS, PUSH_DECAY) * ~self.neck[:, None]
+        after = self._inside(self.guard.signed(posed, jaw_angle)[0])
         return posed, {"before_clearance": before, "clearance_mm": CLEARANCE_MM, "vertices_pushed": int(pushed.sum()),
                        "triangles_turned_by_push": int(folded(Mesh(start, self.head.faces),
-                                                              Mesh(posed, self.head.faces)).sum()),
-                       "vertices_inside_bone": int(left.sum()),
-                       "max_depth_inside_bone_mm": round(float(max(0.0, -s[~self.neck].min(initial=0.0))), 2)}
+                                                              Mesh(posed, self.head.faces)).sum()), **after}
+
+    def _inside(self, signed: np.ndarray) -> dict[str, Any]:
+        """How many vertices (the neck aside) lie inside the bone, and how deep the deepest."""
+        return {"vertices_inside_bone": int(((signed < 0) & ~self.neck).sum()),
+                "max_depth_inside_bone_mm": round(float(max(0.0, -signed[~self.neck].min(initial=0.0))), 2)}

@@ -25,7 +25,7 @@ from .frame import HeadFrame, head_frame
 from .geometry import ClosestPoint, RayCaster, smoothed_normals
 from .hints import Guides, HintOptions, apply_hints
 from .landmarks import LandmarkSet, load_catalogue, skin_only_ids, skull_landmark_ids
-from .tables import DepthTable
+from .tables import DepthTable, MeasuredDepths
 from .template import Template
 from .warp import ThinPlateWarp, fit_similarity
 
@@ -135,6 +135,15 @@ def rewarp(result: Reconstruction, name: str, target_lps: np.ndarray) -> Mesh:
     warp = ThinPlateWarp(result.pairs_source, dst, names=result.pair_names)
     return Mesh(warp(result.aligned_template.vertices), result.aligned_template.faces)
 
+def ct_signed(volume: Volume, bone_level: float, points: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """`distance` (N,) from `points` to the skull surface, negative where the CT there is bone: a value at or
+    above `bone_level` within BONE_REACH_MM of the surface (bone-valued CT farther off is not this skull's bone:
+    a dense skin rind — the frozen sample's is above the bone level —, bone the isolation left out, metal)."""
+    ijk = volume.lps_to_index(points)
+    hu = ndimage.map_coordinates(volume.hu, ijk[:, ::-1].T, order=1, mode="constant", cval=float(volume.hu.min()))
+    return np.where((hu >= bone_level) & (distance <= BONE_REACH_MM), -distance, distance)
+
+
 def skin_skull_check(
     ctx: SkullContext,
     skin: Mesh,
@@ -152,13 +161,7 @@ def skin_skull_check(
     signed, _, _ = ctx.closest.signed(skin.vertices)
     method = "sign of the distance to the skull surface"
     if ctx.volume is not None and ctx.bone_level is not None:
-        ijk = ctx.volume.lps_to_index(skin.vertices)
-        hu = ndimage.map_coordinates(ctx.volume.hu, ijk[:, ::-1].T, order=1, mode="constant",
-                                     cval=float(ctx.volume.hu.min()))  # fmt: skip
-        # Bone-valued CT farther than BONE_REACH_MM from the skull surface is not this skull's bone: a dense skin
-        # rind (the frozen sample's is above the bone level), bone the isolation left out, metal.
-        bone = (hu >= ctx.bone_level) & (np.abs(signed) <= BONE_REACH_MM)
-        signed = np.where(bone, -np.abs(signed), np.abs(signed))
+        signed = ct_signed(ctx.volume, ctx.bone_level, skin.vertices, np.abs(signed))
         method = f"CT value at the vertex >= bone level {ctx.bone_level:.0f} within {BONE_REACH_MM:g} mm of the skull"
     area = skin.vertex_areas()
     considered = np.abs(signed) < reach_mm
@@ -348,14 +351,13 @@ def reconstruct(
                                             dict(zip(ids, d, strict=True)), frame, ctx.skull)  # fmt: skip
         if len(pts.names):
             n_e = ctx.normals_at(pts.points_lps, options.normal_radius_mm)
-            along = getattr(table, "along", None)
-            if along is not None:
+            if isinstance(table, MeasuredDepths) and table.along is not None:
                 # Perfect depths (validation only): every depth the fit uses is this CT's, the arcs' too (their
                 # interpolated depths cost ~10 points within 2.5 mm on both development heads).
-                measured = along(pts.points_lps, n_e)
+                measured = table.along(pts.points_lps, n_e)
                 measured_e = np.isfinite(measured)
                 pts = dataclasses.replace(pts, depth_mm=np.where(measured_e, measured, pts.depth_mm))
-                notes.append(f"extra landmarks: {int(np.isfinite(measured).sum())} of {len(measured)} depths "
+                notes.append(f"extra landmarks: {int(measured_e.sum())} of {len(measured)} depths "
                              "measured on this CT (validation only), the rest interpolated")  # fmt: skip
             q_e = pts.points_lps + pts.depth_mm[:, None] * n_e
     timings["extra_points"] = time.perf_counter() - t

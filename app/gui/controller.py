@@ -72,7 +72,7 @@ class CaseController(QObject):
         self.expression: dict[str, float] = {}
         self.posed = None
         self._poser: tuple[tuple, object] | None = None  # ((the fit, the registration) it is for, its Poser)
-        # Connected first, so the views see the new fit already posed (live refits skip the bone guard: ~1 s).
+        # Connected first, so the views see the new fit already posed (live refits skip the bone guard: ~0.6 s).
         self.reconstructionChanged.connect(lambda: self._repose(clear_bone=False))
 
     # --- opening --------------------------------------------------------------------------------------------
@@ -367,7 +367,7 @@ class CaseController(QObject):
 
     # --- expressions ----------------------------------------------------------------------------------------
     def poser(self):
-        """The :class:`~facerecon.fitting.expressions.Poser` of the current fit (made once per fit, ~1 s: the
+        """The :class:`~facerecon.fitting.expressions.Poser` of the current fit (made once per fit, ~0.4 s: the
         fit's Jacobians, the jaw's hinge, the skull as the bone guard)."""
         r = self.case.reconstruction
         if r is None:

@@ -34,10 +34,16 @@ def expressions(template):
 
 
 @pytest.fixture(scope="module")
-def fitted(template):
-    """The sample fitted with its reference landmarks and guides, and the fit's map."""
+def sample_ct():
+    """The sample's CT and its surfaces, extracted once for the module."""
     volume = load_volume(SAMPLE / "vhf_head_1mm.mha")
-    surfaces = extract_surfaces(volume)
+    return volume, extract_surfaces(volume)
+
+
+@pytest.fixture(scope="module")
+def fitted(template, sample_ct):
+    """The sample fitted with its reference landmarks and guides, and the fit's map."""
+    volume, surfaces = sample_ct
     ctx = SkullContext(surfaces.skull, volume=volume, bone_level=surfaces.thresholds.bone)
     result = reconstruct(ctx, read_markups(SAMPLE / "skull_landmarks.mrk.json"), template, load_table("rhine1984"),
                          ReconstructOptions(), load_guides(SAMPLE / "guides.json"))  # fmt: skip
@@ -138,15 +144,14 @@ def test_bad_expressions_are_one_clear_error(expressions):
 
 
 @pytest.fixture(scope="module")
-def poser_parts(fitted, template):
+def poser_parts(fitted, sample_ct):
     """The sample's skull registered to the reference (its condyles, its mandible's triangles) and the CT."""
     from facerecon.fitting.autolandmarks import register_atlas
     from facerecon.fitting.skull_atlas import load_atlas
     from facerecon.fitting.skull_parts import condyles, mandible_faces
 
     result, warp, linear = fitted
-    volume = load_volume(SAMPLE / "vhf_head_1mm.mha")
-    surfaces = extract_surfaces(volume)
+    volume, surfaces = sample_ct
     atlas = load_atlas()
     reg = register_atlas(atlas, surfaces.skull)
     hinge = Hinge.through(*condyles(atlas, reg), "test")
