@@ -18,14 +18,15 @@ level all of it is one connected piece with the skin. It is taken apart by thick
    or couch reaches further), and dense pieces covered by them (nasal bones, the alveolar rim — not a bite
    block's outer part standing in the air).
 
-Where the mask lies on the skin it cannot be told from skin by density; there the surface lies up to the mask's
-thickness outside the skin, with its perforation pattern (the record says when a mask was found, and this).
+Where the mask lies on the skin it cannot be told from skin by density; the voxels of its free parts
+(:attr:`Body.mask_points`) tell where it is, and :func:`facerecon.volume.mask.skin_under_mask` takes its lattice
+off the skin's surface there.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -70,10 +71,25 @@ def _fine(coarse: np.ndarray, step: np.ndarray, shape: tuple[int, ...]) -> np.nd
     return np.pad(out, pad, mode="edge") if any(p[1] for p in pad) else out
 
 
-def body_mask(volume: Volume, level: float, *, thin_mm: float = THIN_MM, core_mm: float = CORE_MM,
-              wide_mm: float = WIDE_MM, dense_hu: float = DENSE_HU) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
-    """Voxels (array shaped like ``volume.hu``) of the patient's body at iso-level `level`, and a summary of what
-    was left out (see the module's notes).
+@dataclass(frozen=True)
+class Body:
+    """The patient's body in a CT (see :func:`find_body`)."""
+
+    voxels: np.ndarray  # bool, shaped like ``volume.hu``
+    info: dict[str, Any]
+    mask_points: np.ndarray  # (N, 3) LPS mm: the centres of the mask's voxels standing off the body (may be empty)
+
+
+def body_mask(volume: Volume, level: float, **options: float) -> tuple[np.ndarray, dict[str, Any]]:
+    """The body's voxels and the summary of :func:`find_body`."""
+    body = find_body(volume, level, **options)
+    return body.voxels, body.info
+
+
+def find_body(volume: Volume, level: float, *, thin_mm: float = THIN_MM, core_mm: float = CORE_MM,
+              wide_mm: float = WIDE_MM, dense_hu: float = DENSE_HU) -> Body:  # fmt: skip
+    """The patient's body at iso-level `level`, a summary of what was left out (see the module's notes), and
+    where a thermoplastic mask was found standing off it.
 
     On grids finer than WORK_MM the body is found on every n-th voxel (n = WORK_MM // step; a 2 mm thick mask is
     still two samples thick on a 1 mm grid taken every second voxel) and carried back to the full grid; the skin's
@@ -81,19 +97,22 @@ def body_mask(volume: Volume, level: float, *, thin_mm: float = THIN_MM, core_mm
     spacing = np.asarray(volume.spacing, float)[::-1]
     step = np.maximum(1, np.floor(WORK_MM / spacing + 1e-6)).astype(int)
     if (step == 1).all():
-        return _body_mask(volume, level, thin_mm, core_mm, wide_mm, dense_hu)
+        voxels, info, mask = _body_mask(volume, level, thin_mm, core_mm, wide_mm, dense_hu)
+        return Body(voxels, info, volume.index_to_lps(np.argwhere(mask)[:, ::-1].astype(float)))
     sub = replace(volume, hu=volume.hu[:: step[0], :: step[1], :: step[2]],
                   spacing=np.asarray(volume.spacing, float) * step[::-1])  # fmt: skip
-    coarse, info = _body_mask(sub, level, thin_mm, core_mm, wide_mm, dense_hu)
+    coarse, info, mask = _body_mask(sub, level, thin_mm, core_mm, wide_mm, dense_hu)
     info["grid_step_voxels"] = step[::-1].tolist()
     # Grown by one coarse voxel before it is carried back: a fine voxel of the skin whose coarse sample fell just
     # outside must stay (else the skin would shrink by up to a coarse voxel, and every distance to it with it).
     grown = ndi.maximum_filter(coarse.view(np.uint8), size=3).view(bool)
-    return _fine(grown, step, volume.hu.shape) & (volume.hu > level), info
+    return Body(_fine(grown, step, volume.hu.shape) & (volume.hu > level), info,
+                volume.index_to_lps((np.argwhere(mask) * step)[:, ::-1].astype(float)))
 
 
 def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wide_mm: float,
-               dense_hu: float) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+               dense_hu: float) -> tuple[np.ndarray, dict[str, Any], np.ndarray]:  # fmt: skip
+    """Body voxels, summary, and the voxels of the mask's pieces that stand off the body."""
     t0 = time.perf_counter()
     hu = volume.hu
     spacing = np.asarray(volume.spacing, float)[::-1]  # array axes (k, j, i)
@@ -127,7 +146,7 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
     clabels, cn = ndi.label(deep)
     if cn == 0:
         return kept, {"found": False, "reason": f"nothing {2 * core_mm:g} mm thick at {level:.0f} HU",
-                      "seconds": round(time.perf_counter() - t0, 2)}  # fmt: skip
+                      "seconds": round(time.perf_counter() - t0, 2)}, np.zeros_like(kept)  # fmt: skip
     csizes = np.bincount(clabels.ravel())
     csizes[0] = 0
     from_core = _edt(clabels != int(np.argmax(csizes)), cspacing)
@@ -142,16 +161,20 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
     # A mask: wide thin pieces lying on the body (most of them within MASK_GAP_MM of its surface); couch and
     # holder shells lie further off.
     on_body = _fine(from_core <= core_mm + MASK_GAP_MM, step, hu.shape)
-    mask_like = wide & ~dense & (np.bincount(labels[on_body], minlength=n + 1) > 0.5 * sizes)
+    lying_on = ~dense & (np.bincount(labels[on_body], minlength=n + 1) > 0.5 * sizes)
+    mask_like = wide & lying_on
     mask_like[0] = False
+    # Where the mask lies: its wide pieces, and the smaller ones standing off the body that its pressed parts cut
+    # it into (over the eyes, beside the nose, under the chin).
+    mask_parts = mask_like | (standing_off & lying_on)
+    mask_parts[0] = False
     info = {
         "found": True,
         "level_hu": round(float(level), 1),
         "thin_mm": thin_r,
         "core_mm": core_mm,
         "mask": {"found": bool(sizes[mask_like].sum() * vox > MASK_MIN_ML), "pieces": int(mask_like.sum()),
-                 "ml": round(float(sizes[mask_like].sum()) * vox, 1),
-                 "on_skin": "left: where the mask lies on the skin the surface may be up to its thickness out"},
+                 "ml": round(float(sizes[mask_like].sum()) * vox, 1)},
         "other_wide_thin_pieces": int((wide & ~mask_like)[1:].sum()),
         "other_wide_thin_ml": round(float(sizes[1:][(wide & ~mask_like)[1:]].sum()) * vox, 1),
         "dense_thin_pieces": int(dense[1:].sum()),
@@ -162,7 +185,9 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
         "body_ml": round(float(body.sum()) * vox, 1),
         "seconds": round(time.perf_counter() - t0, 2),
     }
-    return body, info
+    found = bool(info["mask"]["found"])
+    info["mask"]["with_small_pieces_ml"] = round(float(sizes[mask_parts].sum()) * vox, 1)
+    return body, info, (mask_parts[labels] if found else np.zeros_like(body))
 
 
 def _features(hu: np.ndarray, inside: np.ndarray, body: np.ndarray, rest: np.ndarray, around: np.ndarray,

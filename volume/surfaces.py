@@ -16,6 +16,7 @@ from scipy import ndimage
 
 from . import _vtk
 from .errors import SurfaceError
+from .mask import skin_under_mask
 from .mesh import Mesh
 from .model import Volume
 from .progress import Progress, tick
@@ -384,12 +385,14 @@ def _head_bone_level(volume: Volume, head: np.ndarray, thresholds: Thresholds) -
     return replace(thresholds, bone=bone, soft_mode=found, bone_method=method)
 
 
-def _isolate_body(volume: Volume, thresholds: Thresholds) -> tuple[Volume, Volume, np.ndarray, dict[str, Any]]:
-    """The CT for the skin (air outside the patient's body) and for the bone (also nothing below the neck), and
-    the head's voxels (the body above the neck)."""
-    from .body import below, body_mask, neck_cut
+def _isolate_body(volume: Volume, thresholds: Thresholds) -> tuple[Volume, Volume, np.ndarray, dict[str, Any],
+                                                                   np.ndarray]:  # fmt: skip
+    """The CT for the skin (air outside the patient's body) and for the bone (also nothing below the neck), the
+    head's voxels (the body above the neck), the summary, and the free mask's voxels (LPS mm)."""
+    from .body import below, find_body, neck_cut
 
-    body, info = body_mask(volume, thresholds.skin)
+    found = find_body(volume, thresholds.skin)
+    body, info = found.voxels, found.info
     air = np.asarray(min(float(volume.hu.min()), thresholds.skin - 1.0)).astype(volume.hu.dtype)
     # Only what was left out changes: the voxels just outside the body keep their values, so the skin's iso-level
     # crossing stays where it was (air there would pull it outwards by up to a voxel).
@@ -407,7 +410,7 @@ def _isolate_body(volume: Volume, thresholds: Thresholds) -> tuple[Volume, Volum
         dropped = bone_hu[region] > thresholds.bone
         info["neck"]["bone_below_ml"] = round(float(dropped.sum()) * float(np.prod(spacing)) / 1000.0, 1)
         bone_hu[region] = np.minimum(bone_hu[region], air)
-    return replace(volume, hu=skin_hu), replace(volume, hu=bone_hu), head, info
+    return replace(volume, hu=skin_hu), replace(volume, hu=bone_hu), head, info, found.mask_points
 
 
 def extract_surfaces(
@@ -465,9 +468,10 @@ def extract_surfaces(
     info: dict[str, Any] = {}
     results = {}
     skin_volume = bone_volume = volume
+    mask_points = np.zeros((0, 3))
     if isolate_body:
         report(0.02, "finding the patient's body (mask, couch, holders left out)")
-        skin_volume, bone_volume, head, info["body"] = _isolate_body(volume, thresholds)
+        skin_volume, bone_volume, head, info["body"], mask_points = _isolate_body(volume, thresholds)
         if bone_hu is None and thresholds.soft_mode is not None:
             thresholds = _head_bone_level(volume, head, thresholds)
         lap("body")
@@ -491,6 +495,12 @@ def extract_surfaces(
             small = smooth(small, iterations=smooth_iterations)
             lap(f"{name}_smooth")
         small = orient_outward(small, volume)
+        lap(f"{name}_orient")
+        under_mask = None
+        if name == "skin" and len(mask_points):
+            report(base + 0.38, "skin: taking the mask's lattice off where it lies on the skin")
+            small, under_mask = skin_under_mask(small, mask_points)
+            lap("skin_under_mask")
         info[name] = {
             "level": round(float(level), 2),
             "triangles_isosurface": raw.n_triangles,
@@ -500,8 +510,8 @@ def extract_surfaces(
             "area_mm2": round(small.area(), 1),
             "outward_normal_fraction": round(outward_fraction(small, volume), 4),
             **pieces,
+            **({"under_mask": under_mask} if under_mask is not None else {}),
         }
-        lap(f"{name}_orient")
         results[name] = small
         if name == "skull" and remove_foreign_objects:
             report(base + 0.4, "erasing wires and pins on the skin")

@@ -32,6 +32,11 @@ def test_what_is_not_the_patient_is_left_out(planning_case):
     skin = planning_case.surfaces.skin.vertices
     head = skin[:, 2] > 0
     assert skin[head, 1].max() < 140 and np.ptp(skin[head, 0]) < 180
+    # The mask's lattice taken off the skin where it is pressed on (forehead, nose, temples, chin; measured: 812 cm2
+    # lowered by more than 0.5 mm, 90th percentile 1.1 mm in reach of the mask, at most its 3 mm).
+    under = info["skin"]["under_mask"]
+    assert under["applied"] and under["lowered_more_than_0.5mm_cm2"] > 300
+    assert 0.5 < under["lowered_mm"]["p90_in_zone"] < 2.0 and under["lowered_mm"]["max"] <= 3.0
 
 
 def test_the_face_keeps_its_nose_under_the_mask(planning_case):

@@ -99,8 +99,10 @@ def test_the_face_under_a_mask_keeps_its_nose():
 
 
 def test_the_skin_under_a_mask_lies_on_the_skin(planning):
-    """Where the mask stands off the skin, the skin is where it was; where it lies on it (the front), the surface
-    may be up to the mask's thickness out (2 mm, and the ramp), never more; nothing of the bar sticks out."""
+    """Where the mask stands off the skin, the skin is where it was; where it lies on it (the front), the lattice
+    is taken off: the surface lies on the skin but where the mask's bars run solid for more than the opening's
+    width (6 mm: the phantom's perforations leave such stretches on the head's sides), never more than its
+    thickness out; nothing of the bar sticks out."""
     ph, vol, (_, _, _, mask_in) = planning
     surf = extract_surfaces(vol, target_triangles=60_000)
     v = surf.skin.vertices
@@ -110,8 +112,14 @@ def test_the_skin_under_a_mask_lies_on_the_skin(planning):
     free = (gap > 3.0) & ~behind
     assert free.sum() > 0.3 * len(v)
     assert np.percentile(np.abs(d[free]), 99) < 0.5 * vol.spacing.min() + 0.1  # the phantom's own accuracy
+    # Measured: median 0.10 mm, 90th percentile 1.05 mm (the mask's outer side, as extracted: 0.94 / 1.70 mm).
+    on = (gap < 0.5) & ~behind
+    assert on.sum() > 0.1 * len(v)
+    assert np.median(d[on]) < 0.3 and np.percentile(d[on], 90) < 1.3
     assert d[~behind].max() < 2.0 + 2 * vol.spacing.max()  # the mask's thickness and a ramp
     assert surf.info["body"]["mask"]["found"]
+    under = surf.info["skin"]["under_mask"]
+    assert under["applied"] and 0.5 < under["lowered_mm"]["p90_in_zone"] < 2.0
 
 
 def test_no_neck_cut_on_a_head_only_scan(planning):

@@ -86,6 +86,7 @@ def test_skin_is_one_piece_without_table_or_debris(phantom):
     assert len(np.unique(surf.skin.face_regions())) == 1
     # Nothing of the slab survives: every skin vertex is on the ellipsoid.
     assert np.abs(phantom.skin.distance(surf.skin.vertices)).max() < 0.5 * phantom.volume.spacing.min()
+    assert not surf.info["body"]["mask"]["found"] and "under_mask" not in skin_info  # no mask: nothing lowered
 
 
 def test_skull_keeps_cranium_and_mandible_drops_debris(phantom):
@@ -212,6 +213,7 @@ def test_vhf_surfaces(vhf_mha):
     assert all(199_000 <= m.n_triangles <= 200_000 for m in (surf.skin, surf.skull))  # decimation target
     assert surf.info["skin"]["outward_normal_fraction"] > 0.97
     assert surf.info["skull"]["outward_normal_fraction"] > 0.97
+    assert "under_mask" not in surf.info["skin"]  # a cadaver scanned without a mask: its skin as extracted
     # The head fills the field of view left-right and runs the whole height; skull is inside the skin.
     lo, hi = surf.skull.vertices.min(0), surf.skull.vertices.max(0)
     slo, shi = surf.skin.vertices.min(0), surf.skin.vertices.max(0)
