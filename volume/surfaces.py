@@ -18,6 +18,7 @@ from . import _vtk
 from .errors import SurfaceError
 from .mask import skin_under_mask
 from .mesh import Mesh
+from .metal import calm_metal_streaks
 from .model import Volume
 from .progress import Progress, tick
 
@@ -423,6 +424,7 @@ def extract_surfaces(
     min_piece_fraction: float = DEFAULT_MIN_PIECE_FRACTION,
     remove_foreign_objects: bool = True,
     isolate_body: bool = True,
+    calm_streaks: bool = True,
     progress: Progress | None = None,
 ) -> Surfaces:
     """Skin (outer surface, one piece) and skull (cranium and mandible, debris dropped) of a head CT.
@@ -445,6 +447,9 @@ def extract_surfaces(
     isolate_body : bool
         Leave out what is not the patient — a thermoplastic mask, couch, head holder, bite block — and the bone
         below the neck when the scan reaches the shoulders (:mod:`facerecon.volume.body`).
+    calm_streaks : bool
+        Take the notches and fins that streaks from dental metal make in the skin out of the slices that show
+        them (:mod:`facerecon.volume.metal`).
 
     Raises
     ------
@@ -466,6 +471,10 @@ def extract_surfaces(
     thresholds = choose_thresholds(volume, skin_hu=skin_hu, bone_hu=bone_hu)
     lap("thresholds")
     info: dict[str, Any] = {}
+    if calm_streaks:
+        report(0.01, "looking for streaks from metal")
+        volume, info["metal_streaks"] = calm_metal_streaks(volume, thresholds.skin, thresholds.bone)
+        lap("metal_streaks")
     results = {}
     skin_volume = bone_volume = volume
     mask_points = np.zeros((0, 3))
@@ -539,6 +548,7 @@ def extract_surfaces(
         "min_piece_fraction": min_piece_fraction,
         "remove_foreign_objects": remove_foreign_objects,
         "isolate_body": isolate_body,
+        "calm_streaks": calm_streaks,
         "bone_fraction_of_gap": BONE_FRACTION_OF_GAP,
     }
     return Surfaces(results["skin"], results["skull"], thresholds, info)

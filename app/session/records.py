@@ -129,6 +129,7 @@ def extract_record(case: Case, outputs: dict[str, str], timings: dict[str, float
         "skull": surfaces.info["skull"],
         "orientation": (surfaces.info["skull"].get("isolation") or {}).get("orientation"),
         "foreign_objects": surfaces.info.get("foreign_objects"),
+        "metal_streaks": surfaces.info.get("metal_streaks"),
         "body": surfaces.info.get("body"),
         "outputs": outputs,
         "timings_s": {**_rounded(timings), **surfaces.info["timings_s"]},

@@ -214,6 +214,8 @@ def test_vhf_surfaces(vhf_mha):
     assert surf.info["skin"]["outward_normal_fraction"] > 0.97
     assert surf.info["skull"]["outward_normal_fraction"] > 0.97
     assert "under_mask" not in surf.info["skin"]  # a cadaver scanned without a mask: its skin as extracted
+    # Its incisors' enamel reads above the metal level (79 mm3) but throws no streaks: no slice is changed.
+    assert surf.info["metal_streaks"]["metal_found"] and not surf.info["metal_streaks"]["streaks_found"]
     # The head fills the field of view left-right and runs the whole height; skull is inside the skin.
     lo, hi = surf.skull.vertices.min(0), surf.skull.vertices.max(0)
     slo, shi = surf.skin.vertices.min(0), surf.skin.vertices.max(0)
