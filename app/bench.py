@@ -371,8 +371,8 @@ def bench_case_to_report(dicom: Path, repeat: int) -> tuple[dict[str, float], di
 def bench_planning_ct(folder: Path) -> tuple[dict[str, float], dict]:
     """The real planning CT (`rt-head-chus082`: mask, holder, couch, bite block, 3 mm slices, down to the chest),
     fully automatic: what the extraction left out, the skull's extent, the landmarks, and for every build the
-    folds before and after the fit's unfolding and the distance to the true skin (which still carries the mask
-    where it lies on the face)."""
+    folds before and after the fit's unfolding and the distance to the true skin (as extracted: the mask's
+    lattice taken off where it lies on the face, `skin.under_mask`)."""
     import numpy as np
 
     from facerecon.session import Case, TableChoice, steps
@@ -388,6 +388,8 @@ def bench_planning_ct(folder: Path) -> tuple[dict[str, float], dict]:
     body, iso = s.info.get("body", {}), s.info["skull"].get("isolation", {})
     info: dict[str, Any] = {
         "mask_found": body.get("mask", {}).get("found"), "mask_ml": body.get("mask", {}).get("ml"),
+        "skin_under_mask": {k: v for k, v in s.info["skin"].get("under_mask", {}).items()
+                            if k in ("applied", "lowered_more_than_0.5mm_cm2", "lowered_mm")},
         "couch_and_holder_shells_ml": body.get("other_wide_thin_ml"),
         "neck_cut": body.get("neck", {}), "bone_hu": round(s.thresholds.bone, 1),
         "skull_extent_mm": [round(float(x), 1) for x in np.ptp(s.skull.vertices, axis=0)],

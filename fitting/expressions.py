@@ -66,6 +66,11 @@ JAW_SHAPE = "jawOpen"
 #: with a smooth (cosine) fade in between.
 MOVING_REGIONS = ("face", "lips", "nose", "eyebrows", "eyelids")
 STILL_RAMP_MM = 30.0
+#: The forehead moves with its own muscles only: frontalis (AU1, AU2) and the brow lowerers (AU4: corrugator,
+#: procerus, depressor supercilii). Every other shape's motion fades out (cosine) from the eyebrows' top to
+#: FOREHEAD_RAMP_MM above them, where orbicularis oculi's orbital part ends and frontalis alone lies under the skin.
+FOREHEAD_AUS = ("AU1", "AU2", "AU4")
+FOREHEAD_RAMP_MM = 15.0
 #: Rings over which the skin around a vertex pushed out of the bone follows it, each ring at PUSH_DECAY of the last
 PUSH_RINGS = 20
 PUSH_DECAY = 0.95
@@ -352,6 +357,9 @@ class Poser:
     - **The neck and the back of the head stay put**: every move fades to nothing over STILL_RAMP_MM from the
       regions that make faces (the captures move the neck and ears by ~1 mm; a head turned in a portrait would
       not).
+    - **The forehead moves with its own muscles**: only the shapes of FOREHEAD_AUS move it; the others fade out
+      over FOREHEAD_RAMP_MM above the eyebrows (the capture's AU6, cheekSquint, slides the whole forehead down and
+      back by 0.75 mm: no muscle of the cheek or the eye's orbit reaches that high).
     - **The eyelids rest on the eyes** (`globes`, :func:`rest_lids`), open or closed as the shapes move them.
     - **No skin enters the bone**: with a :class:`BoneGuard`, every vertex (the neck region aside, as in the skin
       check) closer than CLEARANCE_MM to the posed skull is pushed out along the bone's normal, its neighbours
@@ -371,6 +379,10 @@ class Poser:
         far = cKDTree(template_vertices[moving]).query(template_vertices)[0] if moving.any() else np.zeros(n)
         self.still = 0.5 * (1 + np.cos(np.pi * np.clip(far / STILL_RAMP_MM, 0.0, 1.0)))  # 1 on the face, 0 far off
         self.neck = np.isin(region, [c for c, name in region_names.items() if name == "neck"])
+        self.brow_shapes = {s for au in FOREHEAD_AUS for s in expressions.facs.get(au, [])}
+        brows = np.isin(region, [c for c, name in region_names.items() if name == "eyebrows"])
+        up = template_vertices[:, 2] - (template_vertices[brows, 2].max() if brows.any() else np.inf)
+        self.below_forehead = 0.5 * (1 + np.cos(np.pi * np.clip(up / FOREHEAD_RAMP_MM, 0.0, 1.0)))
         self.jaw = self._jaw() if hinge is not None and JAW_SHAPE in expressions.names else None
 
     def _jaw(self) -> dict[str, Any]:
@@ -396,8 +408,13 @@ class Poser:
         move: ~0.6 s a pose on the sample, against ~5 ms without)."""
         x = self.head.vertices
         rest = {s: w for s, w in weights.items() if not (self.jaw is not None and s == JAW_SHAPE)}
-        moved = carried(self.maps, self.ex.displacement(rest))
-        info: dict[str, Any] = {"still_ramp_mm": STILL_RAMP_MM}
+        brow = {s: w for s, w in rest.items() if s in self.brow_shapes}
+        other = {s: w for s, w in rest.items() if s not in self.brow_shapes}
+        moved = carried(self.maps, self.ex.displacement(brow) +
+                        self.below_forehead[:, None] * self.ex.displacement(other))  # fmt: skip
+        info: dict[str, Any] = {"still_ramp_mm": STILL_RAMP_MM,
+                                "forehead": f"moved by {', '.join(FOREHEAD_AUS)} only; other shapes fade out from the "
+                                            f"eyebrows to {FOREHEAD_RAMP_MM:g} mm above them"}  # fmt: skip
         jaw_angle = 0.0
         if self.jaw is not None and weights.get(JAW_SHAPE):
             w = weights[JAW_SHAPE]

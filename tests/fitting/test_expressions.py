@@ -97,24 +97,31 @@ def test_under_an_affine_fit_the_carried_shape_is_the_affinely_mapped_one(templa
     assert np.abs(carry(bent, linear, points, shape) - shape @ (a @ linear).T).max() > 0.1
 
 
-def test_a_smile_moves_both_mouth_corners_and_leaves_the_forehead(fitted, expressions, template):
-    result, _, _ = fitted
-    moved = np.linalg.norm(_posed(fitted, expressions, "smile") - result.mesh.vertices, axis=1)
+def test_a_smile_moves_both_mouth_corners_and_leaves_the_forehead(poser_parts, expressions, template):
+    result = poser_parts[0]
+    poser = _poser(poser_parts, expressions, template, guard=False)
+
+    def moved(name):
+        return np.linalg.norm(poser.pose(expressions.shape_weights(name)).vertices - result.mesh.vertices, axis=1)
+
+    smile = moved("smile")
     # The template's mouth corners (the ch skin landmarks): the model's smile pulls each by ~10 mm.
-    corners = [moved[_nearest(template, n)] for n in ("ch_L", "ch_R")]
+    corners = [smile[_nearest(template, n)] for n in ("ch_L", "ch_R")]
     assert min(corners) >= 3.0, corners
-    # Forehead: the face region from 15 mm above the eyebrows up (template frame, S up). The issue asks for at
-    # most 0.5 mm (median); this is not met, and not by the carrying: the model's own AU6 shape (cheekSquint, as
-    # upstream's FACS table has it) slides the whole forehead skin down and back by 0.75 mm on the template itself
-    # (AU12 alone: 0.001 mm), and the smile moves it 0.67 mm on this head. What is asserted: the carried motion
-    # is the template's, scaled by the fit (under 1.2 x), and under 0.8 mm.
+    # Forehead: the face region from 15 mm above the eyebrows up (template frame, S up); at most 0.5 mm (median).
+    # The model's own AU6 shape (cheekSquint, as upstream's FACS table has it) slides the whole forehead skin down
+    # and back by 0.75 mm on the template itself (the carried smile: 0.67 mm on this head); the poser leaves the
+    # forehead to its own muscles' shapes. Measured: 0.0 mm. The brows' AUs still move it (worried, AU1 + AU4:
+    # 2.47 mm), and AU6 alone still raises the cheeks (7.2 mm at most).
     z = template.mesh.vertices[:, 2]
     brows = template.region_mask("eyebrows")
     forehead = template.region_mask("face") & (z > z[brows].max() + 15.0)
     own = np.linalg.norm(expressions.displacement(expressions.shape_weights("smile")), axis=1)
-    assert forehead.sum() > 50 and np.median(moved[forehead]) <= min(0.8, 1.2 * np.median(own[forehead]))
-    assert np.median(np.linalg.norm(expressions.displacement(expressions.shape_weights(au={"AU12": 1.0})),
-                                    axis=1)[forehead]) < 0.05  # fmt: skip
+    assert forehead.sum() > 50 and np.median(own[forehead]) > 0.5  # the capture's slide is there to leave out
+    cheeks = np.linalg.norm(poser.pose(expressions.shape_weights(au={"AU6": 1.0})).vertices - result.mesh.vertices,
+                            axis=1)  # fmt: skip
+    assert np.median(smile[forehead]) <= 0.5
+    assert np.median(moved("worried")[forehead]) > 1.0 and cheeks.max() > 3.0
 
 
 def test_surprise_drops_the_chin_and_keeps_the_vertex_order(fitted, expressions, template):
