@@ -138,13 +138,14 @@ def test_the_held_out_reference_lies_on_this_skull_and_validates(planning_case, 
 
 
 def test_automatic_landmarks_on_a_head_the_reference_skull_was_not_built_from(planning_case):
-    """The held-out figure: the shipped reference skull carries only the sample's landmarks. Measured 1.83 mm mean,
-    1.38 median, 5.3 max over 34 landmarks (`facerecon bench`): the issue's target (mean <= 2, max <= 6 mm) is met;
-    the worst are both endocanthions (5.3, 5.1 mm), which keep the registration's point (their rule's point folds
-    the fit) and say so with confidence 0.26-0.28, below the level that lists them for checking. The detector's
-    rules and the reference follow the same written definitions, so this measures how well registration and rules
-    find those constructions on an unseen head, not agreement with a human's placement. The bound on the mean
-    leaves a tenth of a millimetre: a regression of the midline or orbit rules fails it."""
+    """The held-out figure: the shipped reference skull carries only the sample's landmarks. Measured 1.92 mm mean,
+    1.38 median, 5.3 max over 34 landmarks (`facerecon bench`; 1.83, written here earlier, is no longer what the
+    code gives: the A point is now 5.1 mm off, then not among the worst three): the issue's target (mean <= 2,
+    max <= 6 mm) is met; the worst are both endocanthions (5.3, 5.1 mm), which keep the registration's point
+    (their rule's point folds the fit) and say so with confidence 0.26-0.28, below the level that lists them for
+    checking. The detector's rules and the reference follow the same written definitions, so this measures how well
+    registration and rules find those constructions on an unseen head, not agreement with a human's placement. The
+    bound on the mean leaves 0.08 mm: a regression of the midline or orbit rules fails it."""
     from facerecon.bench import landmark_errors
     from facerecon.fitting.autolandmarks import LOW_CONFIDENCE
     from facerecon.fitting.landmarks import read_markups

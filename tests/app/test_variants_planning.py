@@ -29,7 +29,7 @@ from .automatic import frankfort_pitch, run_automatic
 REFERENCE = resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json")
 # Measured (mean / max landmark error, mm): tilted 2.07 / 6.2 (id, confidence 0.29), missing slice 1.78 / 5.6,
 # vault cut 1.94 / 12.5 (sbm2_L, confidence 0.19: the lower molar station, with the vault's registration cue gone);
-# the CT as scanned 1.83 / 5.3 (test_clinical.py).
+# the CT as scanned 1.92 / 5.3 (test_clinical.py).
 VARIANTS = ("tilted_30", "missing_slice", "vault_cut")
 
 
