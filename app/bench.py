@@ -299,9 +299,11 @@ def bench_landmarks_held_out(planning) -> tuple[dict[str, float], dict]:
                                          registration=reg if made_for is planning.surfaces.skull else None)
     seconds["landmarks_held_out.build_reference_skull"] = time.perf_counter() - t
     info["sample_held_out"] = landmark_errors(
-        detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=from_planning), sample_ref)
+        detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=from_planning, volume=sample.volume),
+        sample_ref)  # fmt: skip
     info["sample_in_sample"] = landmark_errors(
-        detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=load_atlas()), sample_ref)
+        detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=load_atlas(), volume=sample.volume),
+        sample_ref)  # fmt: skip
     info["note"] = ("references placed by the same written rules on both heads (scripts/place_vhf_landmarks.py, "
                     "scripts/place_chus082_landmarks.py); landmarks undefined in a reference are not compared")
     return seconds, info

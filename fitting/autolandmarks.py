@@ -16,16 +16,17 @@ Method
    through the porions and orbitales, as their rules (4) place them; reported as the rotation from the scanner axes
    to the head axes.
 4. **Rules**: the catalogue's definitions, constructed on the skull surface in that frame, as the reference
-   landmarks were placed (`scripts/place_vhf_landmarks.py`): porion (top of the ear canal's opening in a side
-   view), the orbit margins (orbitale, supraorbital, exocanthion; in a view along the orbit's axis), glabella and
-   pogonion (most anterior on the midline profile), menton (lowest), nasion and supramentale (deepest point of the
-   midline profile between their neighbours), rhinion (lower end of the nasal bones on the midline profile), the
-   A point and supradentale on the midline maxilla below the aperture, supraglabella by the facial-thirds canon
-   from glabella and the nasal spine, zygion (most lateral on the arch), supraglenoid and mastoid from the
-   porion, lateral orbit and inferior malar from the orbit, gonion (:func:`gonial_angle`), sub-M2 at the second
-   molar's station along the alveolar arch. The others keep the registration's point; so does the endocanthion,
-   whose rule only lowers its confidence (see EN_NOT_MOVED). A rule's point more than RULE_MAX_MOVE_MM from the
-   registration's is not taken.
+   landmarks were placed (`scripts/place_vhf_landmarks.py`): porion (top of the ear canal's opening in a side view),
+   the orbit margins (orbitale, supraorbital, exocanthion; in a view along the orbit's axis), glabella and pogonion
+   (most anterior on the midline profile), menton (lowest), nasion and supramentale (deepest point of the midline
+   profile between their neighbours), infradentale (with the CT: the lower incisors' cemento-enamel junction, or the
+   alveolar crest of a toothless jaw), rhinion (lower end of the nasal bones on the midline profile), the A point
+   and supradentale on the midline maxilla below the aperture, supraglabella by the facial-thirds canon from
+   glabella and the nasal spine, zygion (most lateral on the arch), supraglenoid and mastoid from the porion,
+   lateral orbit and inferior malar from the orbit, gonion (:func:`gonial_angle`), sub-M2 at the second molar's
+   station along the alveolar arch. The others keep the registration's point; so does the endocanthion, whose rule
+   only lowers its confidence (see EN_NOT_MOVED). A rule's point more than RULE_MAX_MOVE_MM from the registration's
+   is not taken (DENTITION_MAX_MOVE_MM for the infradentale).
 5. **Confidence** per landmark from how well the reference surface around it found a partner (coverage within 15 mm
    and the residual there), how far it had to be snapped, and for rule landmarks whether the extreme lies inside its
    search window and how far the rule moved it. A landmark whose surroundings found no partner, or lie outside the
@@ -514,17 +515,45 @@ def _lowest(surf: _Surface, centre_h, half_y: float, why: str):
     return surf.frame.point(hits[j][None])[0], 1.0, why
 
 
+def _infradentale(surf: _Surface, volume: Volume, pog_h: np.ndarray):
+    """Infradentale on the mandible's midline front profile (within 2.5 mm of the midline, so the lower central
+    incisors' labial faces count), from the pogonion 35 mm up: with lower incisors — enamel (ENAMEL_HU) in the CT
+    1-2 mm beneath the profile — the lowest end of their enamel, the cemento-enamel junction (midway between the
+    last sample without enamel and the first with it); without, the alveolar crest, the profile's highest point."""
+    prof = _profile_front(surf, pog_h[2], pog_h[2] + 35.0, pog_h[1], "infradentale", half_width=2.5)
+    prof = prof[prof[:, 2] > pog_h[2] + 2.0]
+    if len(prof) < 5:
+        return None, 0.0, "infradentale: no midline profile above the pogonion"
+    beneath = np.concatenate([prof - np.array([0.0, d, 0.0]) for d in (1.0, 1.5, 2.0)])
+    ijk = volume.lps_to_index(surf.frame.point(beneath))
+    hu = ndimage.map_coordinates(volume.hu, ijk[:, ::-1].T, order=1, mode="nearest").reshape(3, -1).max(0)
+    enamel = np.flatnonzero(hu >= ENAMEL_HU)
+    if len(enamel) and enamel[0] > 0:
+        i = int(enamel[0])
+        return (surf.frame.point(0.5 * (prof[i - 1] + prof[i])[None])[0], 1.0,
+                "infradentale: the lower central incisors' labial cemento-enamel junction on the midline profile "
+                f"(lowest enamel, CT >= {ENAMEL_HU:.0f} HU 1-2 mm beneath the surface)")
+    if len(enamel):
+        return None, 0.0, "infradentale: enamel from the profile's start (no junction above the pogonion)"
+    j = int(np.argmax(prof[:, 2]))
+    return (surf.frame.point(prof[j][None])[0], 1.0 if j < len(prof) - 1 else 0.6,
+            "infradentale: no lower incisors (no enamel beneath the profile), so the alveolar crest stands in: the "
+            "highest point of the midline front profile" + ("" if j < len(prof) - 1 else " [at the window's edge]"))
+
+
 def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, atlas: SkullAtlas | None = None,
                      options: DetectOptions = DetectOptions(),
                      registration: Registration | None = None,
+                     volume: Volume | None = None,
                      progress: Progress | None = None) -> Detection:  # fmt: skip
     """Place the catalogue's 38 skull landmarks on `skull` (LPS mm) with confidences and reasons.
 
     `field_of_view` (the CT's grid, :meth:`FieldOfView.of`) lets the detector tell anatomy that is missing from
     anatomy that is cut off by the scanned box: a landmark whose surroundings (its 15 mm on the reference, as
     registered) lie more than a quarter outside the box, or which itself lies within two voxels of its faces, is
-    undefined. `progress` is called throughout the registration (see :func:`register_atlas`) and may raise to stop
-    the detection.
+    undefined. `volume` (the CT the skull came from) lets the infradentale's rule tell teeth from bone (see
+    :func:`_infradentale`); without it id keeps the registration's point. `progress` is called throughout the
+    registration (see :func:`register_atlas`) and may raise to stop the detection.
     """
     t0 = time.perf_counter()
     atlas = atlas or load_atlas()
@@ -662,7 +691,7 @@ def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, a
     tick(progress, 0.96, "rules and guides")
     t = time.perf_counter()
     if options.rules:
-        _apply_rules(skull, caster, frame, mframe, pos, conf, why, status, vertex_part)
+        _apply_rules(skull, caster, frame, mframe, pos, conf, why, status, vertex_part, volume=volume)
     if ambiguous:  # after the rules, which rebuild the confidences of the points they move
         for name in conf:
             if status[name] == "defined":
@@ -731,6 +760,13 @@ def _part_of_vertices(skull: Mesh, reg: Registration, near_mm: float = 15.0) -> 
 #: A rule's point farther than this from the registration's is not taken (measured: correct moves on the two
 #: landmarked heads are <= 8 mm; failed rules land 15-50 mm away).
 RULE_MAX_MOVE_MM = 15.0
+#: How far the infradentale's rule may move the registration's point (and the scale of the confidence it loses by
+#: moving): a reference skull knows one dentition, and an edentulous crest lies 10-15 mm lower and further back
+#: than a dentate jaw's cemento-enamel junction, which the rule finds in the CT.
+DENTITION_MAX_MOVE_MM = 25.0
+#: Enamel in the CT 1-2 mm beneath a tooth's labial surface (the sample: enamel ~2300 HU, root dentine ~1550 HU);
+#: the sample's reference infradentale was placed at the same level (`scripts/place_vhf_landmarks.py`).
+ENAMEL_HU = 1900.0
 
 
 #: Why the endocanthion keeps the registration's point although its rule finds the bony point (within 0.5 mm of
@@ -744,7 +780,8 @@ FRANKFORT_RULES = ("porion", "orbit")
 
 
 def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadFrame, pos, conf, why, status,
-                 vertex_part: np.ndarray, *, only: tuple[str, ...] | None = None) -> None:  # fmt: skip
+                 vertex_part: np.ndarray, *, only: tuple[str, ...] | None = None,
+                 volume: Volume | None = None) -> None:  # fmt: skip
     """Refine the landmarks the catalogue defines as extremes or constructions, on the skull surface in the head
     frame (`only`: just these rule groups)."""
     cs, ms = _Surface(skull, frame, caster), _Surface(skull, mframe, caster)
@@ -755,7 +792,7 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
     def run(group):
         return only is None or group in only
 
-    def put(name, result):
+    def put(name, result, max_move=RULE_MAX_MOVE_MM, move_scale=10.0):
         p, quality, text = result
         if p is None:
             why[name] += f"; rule skipped ({text})"
@@ -766,7 +803,7 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
             why[name] += f"; rule not applied ({text.split(': ', 1)[0]}: no extreme inside its window)"
             return
         moved = float(np.linalg.norm(p - pos[name]))
-        if moved > RULE_MAX_MOVE_MM:
+        if moved > max_move:
             # A rule that lands this far from the registration has most likely followed other anatomy (an orbit
             # opening merged with the sinus where the floor is lost); the registration's point is kept, in doubt.
             conf[name] = round(0.5 * conf[name], 2)
@@ -775,8 +812,8 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
             return
         pos[name] = p
         # Agreement between the rule and the registration supports the point; a large move lowers confidence.
-        conf[name] = round(float(np.clip(quality * (0.5 + 0.5 * conf[name]) * np.exp(-((moved / 10.0) ** 2)), 0, 1)),
-                           2)  # fmt: skip
+        conf[name] = round(float(np.clip(quality * (0.5 + 0.5 * conf[name]) * np.exp(-((moved / move_scale) ** 2)),
+                                         0, 1)), 2)  # fmt: skip
         why[name] = f"{text}; {moved:.1f} mm from the registration's point"
 
     def check(name, result, why_kept):
@@ -839,6 +876,12 @@ def _apply_rules(skull: Mesh, caster: RayCaster, frame: HeadFrame, mframe: HeadF
     if ok("pog"):
         put("pog", _most_anterior(ms, hm("pog"), 6.0, "pogonion: most anterior point of the chin on the mandible's "
                                   "midsagittal profile (6 mm above and below)"))  # fmt: skip
+    mandible = _part_surface(skull, vertex_part, MANDIBLE, mframe) if ok("pog", "id") and volume is not None else None
+    if mandible is not None:  # its own bone only: the upper incisors stand in front of the lowers' crowns
+        put("id", _infradentale(mandible, volume, hm("pog")), max_move=DENTITION_MAX_MOVE_MM,
+            move_scale=DENTITION_MAX_MOVE_MM)
+    elif ok("pog", "id") and volume is None:
+        why["id"] += "; its rule (teeth or crest) needs the CT, which was not given: the registration's point"
     if ok("pog", "id", "b"):
         put("b", _deepest(ms, hm("pog"), hm("id"), "supramentale: deepest point, behind the chord pog-id, of the "
                           "anterior envelope of the mandible within 2.5 mm of its midline (so the gap between the "

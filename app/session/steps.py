@@ -144,7 +144,7 @@ def detect(case: Case, *, progress: Progress | None = None, cancel: CancelToken 
     made_for, reg = case.skull_registration or (None, None)
     det = detect_landmarks(case.surfaces.skull, field_of_view=case.field_of_view, atlas=load_atlas(),
                            options=DetectOptions(axes_known=case.axes_known),
-                           registration=reg if made_for is case.surfaces.skull else None,
+                           registration=reg if made_for is case.surfaces.skull else None, volume=case.volume,
                            progress=scaled(mon, start, 1.0))  # fmt: skip
     mon(1.0, "landmarks placed")
     lm = det.landmarks

@@ -159,3 +159,31 @@ def test_automatic_landmarks_on_a_head_the_reference_skull_was_not_built_from(pl
     far = {n: x for n, x in e["errors_mm"].items() if x > 6.0}
     assert all(det.confidence[n] < LOW_CONFIDENCE for n in far), {n: det.confidence[n] for n in far}
     assert e["mean_mm_confidence_ge_0_5"] < e["mean_mm_confidence_lt_0_5"]  # confidence tells the worse ones
+
+
+def test_the_other_way_round_the_incisors_are_found_in_the_ct(planning_case):
+    """A reference skull built from this edentulous CT alone, tested on the dentate sample (the bench's
+    `sample_held_out`): its infradentale, the resorbed crest, mapped behind the sample's lower incisors (15.4 mm
+    from the sample's reference at their cemento-enamel junction, b 9.9 mm with it). The rule finds the enamel in
+    the CT: id 3.7 mm, b 0.6 mm, mean 1.22 mm, max 5.2 mm (tr) over 35 landmarks, measured; the issue's target
+    (mean <= 2, max <= 6 mm) now holds this way round too. Without the CT the registration's point stays."""
+    from facerecon.bench import landmark_errors
+    from facerecon.fitting.autolandmarks import atlas_from_reference, detect_landmarks
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.fitting.skull_atlas import load_atlas
+    from facerecon.resources import resource_path
+
+    sample = Case.open(resource_path("samples", "vhf", "vhf_head_1mm.mha"))
+    skull = steps.extract(sample).skull
+    made_for, reg = planning_case.skull_registration
+    ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
+    atlas = atlas_from_reference(load_atlas(), planning_case.surfaces.skull, ref,
+                                 registration=reg if made_for is planning_case.surfaces.skull else None)  # fmt: skip
+    sample_ref = read_markups(resource_path("samples", "vhf", "skull_landmarks.mrk.json"))
+    det = detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=atlas, volume=sample.volume)
+    e = landmark_errors(det, sample_ref)
+    assert e["errors_mm"]["id"] < 5.0 and e["errors_mm"]["b"] < 2.0, e["errors_mm"]
+    assert e["mean_mm"] <= 2.0 and e["max_mm"] <= 6.0, e["worst"]
+    assert "cemento-enamel junction" in det.reasons["id"]
+    blind = landmark_errors(detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=atlas), sample_ref)
+    assert blind["errors_mm"]["id"] > 10.0  # the registration alone: behind the incisors
