@@ -195,22 +195,6 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     return 0
 
 
-def _left_out(record: dict) -> list[str]:
-    """What the extraction found that is not the patient's skin or skull, in a few words each."""
-    body, iso = record.get("body") or {}, record["skull"].get("isolation") or {}
-    out = []
-    if body.get("mask", {}).get("found"):
-        out.append(f"a thermoplastic mask ({body['mask']['ml']:.0f} ml; where it lies on the skin it stays)")
-    if body.get("other_wide_thin_ml", 0) > 20:
-        out.append(f"couch and holder shells ({body['other_wide_thin_ml']:.0f} ml)")
-    if body.get("neck", {}).get("cut"):
-        out.append(f"the bone below the neck ({body['neck']['cut_mm_below_top']:.0f} mm below the top of the head)")
-    if iso.get("triangles_other"):
-        out.append(f"bone that is not skull, e.g. the cervical spine ({iso['triangles_other']:,} triangles, "
-                   "other_bone.ply)")
-    return out
-
-
 def print_extract(record: dict, out: Path, *, preview: bool) -> None:
     th = record["thresholds"]
     unit = "HU" if record["volume"]["values"] == "HU" else "(scanner units)"
@@ -222,7 +206,9 @@ def print_extract(record: dict, out: Path, *, preview: bool) -> None:
     if o:
         say(f"head vs scanner axes: pitch {o['pitch_deg']:+.1f}, roll {o['roll_deg']:+.1f}, "
             f"yaw {o['yaw_deg']:+.1f} deg (reference skull fit; axes {o['axes']})")  # fmt: skip
-    left_out = _left_out(record)
+    from facerecon.session.records import left_out as what_was_left_out
+
+    left_out = what_was_left_out(record)
     if left_out:
         say(f"left out: {'; '.join(left_out)}")
     for warning in record["volume"]["meta"].get("warnings", []):

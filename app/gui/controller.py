@@ -173,6 +173,12 @@ class CaseController(QObject):
         if name in ("extract", "load"):
             self.sections = {}
             self.surfacesChanged.emit()
+            if name == "extract" and self.case.surfaces is not None:
+                from facerecon.session.records import left_out
+
+                told = left_out(self.case.surfaces.info)
+                if told:
+                    self.message.emit("left out: " + "; ".join(told))
         if name == "detect":
             self.landmarksChanged.emit()
             self.guidesChanged.emit()

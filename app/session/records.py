@@ -114,6 +114,28 @@ def input_record(case: Case) -> dict[str, Any]:
 
 
 # --- extract ---------------------------------------------------------------------------------------------------
+def left_out(info: dict[str, Any]) -> list[str]:
+    """What the extraction found that is not the patient's skin or skull, and what it changed of the skin, in a few
+    words each; `info` is ``extract.json`` or the surfaces' own record (the same keys)."""
+    body, iso = info.get("body") or {}, (info.get("skull") or {}).get("isolation") or {}
+    under, streaks = (info.get("skin") or {}).get("under_mask") or {}, info.get("metal_streaks") or {}
+    out = []
+    if body.get("mask", {}).get("found"):
+        lattice = (f"; its lattice taken off the skin where it lies on it, {under['lowered_more_than_0.5mm_cm2']:.0f} "
+                   f"cm2 lowered by > 0.5 mm" if under.get("applied") else "; where it lies on the skin it stays")
+        out.append(f"a thermoplastic mask ({body['mask']['ml']:.0f} ml{lattice})")
+    if body.get("other_wide_thin_ml", 0) > 20:
+        out.append(f"couch and holder shells ({body['other_wide_thin_ml']:.0f} ml)")
+    if body.get("neck", {}).get("cut"):
+        out.append(f"the bone below the neck ({body['neck']['cut_mm_below_top']:.0f} mm below the top of the head)")
+    if iso.get("triangles_other"):
+        out.append(f"bone that is not skull, e.g. the cervical spine ({iso['triangles_other']:,} triangles, "
+                   "other_bone.ply)")
+    if streaks.get("streaks_found"):
+        out.append(f"streaks from metal across the skin ({len(streaks['slices_changed'])} slices calmed)")
+    return out
+
+
 def extract_record(case: Case, outputs: dict[str, str], timings: dict[str, float]) -> dict[str, Any]:
     """``extract.json``: `timings` are the command's own (loading, extraction, hashing, writing, preview)."""
     surfaces, volume = case.surfaces, case.volume

@@ -36,6 +36,10 @@ def test_what_is_not_the_patient_is_left_out(planning_case):
     # lowered by more than 0.5 mm, 90th percentile 1.1 mm in reach of the mask, at most its 3 mm).
     under = info["skin"]["under_mask"]
     assert under["applied"] and under["lowered_more_than_0.5mm_cm2"] > 300
+    from facerecon.session.records import left_out
+
+    told = left_out(info)  # what `extract` prints and the workstation shows after extracting
+    assert "lattice taken off the skin" in told[0] and any("couch" in t for t in told)
     assert 0.5 < under["lowered_mm"]["p90_in_zone"] < 2.0 and under["lowered_mm"]["max"] <= 3.0
 
 
