@@ -536,9 +536,10 @@ def _infradentale(surf: _Surface, volume: Volume, pog_h: np.ndarray):
     if len(enamel):
         return None, 0.0, "infradentale: enamel from the profile's start (no junction above the pogonion)"
     j = int(np.argmax(prof[:, 2]))
-    return (surf.frame.point(prof[j][None])[0], 1.0 if j < len(prof) - 1 else 0.6,
+    edge = prof[j, 2] > pog_h[2] + 34.0  # the bone goes on above the window: no crest found in it
+    return (surf.frame.point(prof[j][None])[0], 0.6 if edge else 1.0,
             "infradentale: no lower incisors (no enamel beneath the profile), so the alveolar crest stands in: the "
-            "highest point of the midline front profile" + ("" if j < len(prof) - 1 else " [at the window's edge]"))
+            "highest point of the midline front profile" + (" [at the window's edge]" if edge else ""))
 
 
 def detect_landmarks(skull: Mesh, *, field_of_view: FieldOfView | None = None, atlas: SkullAtlas | None = None,

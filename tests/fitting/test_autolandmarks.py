@@ -279,3 +279,34 @@ def test_missing_parts_are_undefined_or_refused(atlas):
     jaw_only = Mesh(atlas.mesh.vertices, faces[(atlas.part[faces] == MANDIBLE).all(1)])
     with pytest.raises(LandmarkError, match="does not fit|no cranium"):
         detect_landmarks(jaw_only, atlas=atlas)
+
+
+@pytest.mark.parametrize("teeth", [True, False])
+def test_infradentale_is_the_enamel_s_lower_end_or_the_crest(teeth):
+    """A block of bone 20 mm tall standing for the symphysis, its front face the midline profile: with enamel
+    (2300 HU) in its top 8 mm, infradentale is where the enamel ends going up (12 mm above its base, within the
+    profile's 0.25 mm step and the CT's 1 mm voxels); without, the crest, its top."""
+    import trimesh
+
+    from facerecon.fitting.autolandmarks import _infradentale, _Surface
+    from facerecon.fitting.frame import HeadFrame
+    from facerecon.fitting.geometry import RayCaster
+    from facerecon.volume import Volume
+    from facerecon.volume.mesh import Mesh
+
+    frame = HeadFrame(np.zeros(3), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), np.array([0, 0, 1.0]))
+    box = trimesh.creation.box(extents=(20.0, 8.0, 20.0))
+    block = Mesh(frame.point(box.vertices + np.array([0.0, -4.0, 10.0])), np.asarray(box.faces))  # front at y_h 0
+    ii, jj, kk = np.meshgrid(np.arange(-15, 16), np.arange(-5, 15), np.arange(-5, 26), indexing="ij")
+    lps = np.stack([ii, jj, kk], -1).astype(float)
+    h = frame.coords(lps.reshape(-1, 3)).reshape(lps.shape)
+    inside = (np.abs(h[..., 0]) < 10) & (h[..., 1] < 0) & (h[..., 1] > -8) & (h[..., 2] > 0) & (h[..., 2] < 20)
+    hu = np.where(inside, np.where(teeth & (h[..., 2] > 12.0), 2300, 1000), -50).astype(np.int16)
+    volume = Volume(hu=np.ascontiguousarray(hu.transpose(2, 1, 0)), spacing=np.ones(3),
+                    origin=np.array([-15.0, -5.0, -5.0]), direction=np.eye(3))  # fmt: skip
+    p, quality, why = _infradentale(_Surface(block, frame, RayCaster(block)), volume, np.array([0.0, 0.0, -2.0]))
+    z = frame.coords(p[None])[0, 2]
+    if teeth:
+        assert abs(z - 12.0) < 1.0 and "cemento-enamel junction" in why, (z, why)
+    else:
+        assert abs(z - 20.0) < 0.5 and quality == 1.0 and "crest" in why, (z, why)
