@@ -363,7 +363,8 @@ class Poser:
     - **The eyelids rest on the eyes** (`globes`, :func:`rest_lids`), open or closed as the shapes move them.
     - **No skin enters the bone**: with a :class:`BoneGuard`, every vertex (the neck region aside, as in the skin
       check) closer than CLEARANCE_MM to the posed skull is pushed out along the bone's normal, its neighbours
-      following over a few rings (PUSH_ROUNDS rounds).
+      following over a few rings (PUSH_ROUNDS rounds); a vertex still inside after them (its neighbours' spread
+      pulled it back in) is pushed out on its own.
     """
 
     def __init__(self, head: Mesh, maps: np.ndarray, expressions: Expressions, region: np.ndarray,
@@ -448,6 +449,15 @@ class Poser:
             push = np.zeros_like(posed)
             push[close] = (CLEARANCE_MM - s[close])[:, None] * n[close]
             posed = posed + _spread(self.mean, push, close, PUSH_RINGS, PUSH_DECAY) * ~self.neck[:, None]
+        # What the rounds left inside (a vertex its neighbours' spread pulls back in) goes out on its own.
+        for _ in range(PUSH_ROUNDS):
+            s, n = self.guard.signed(posed, jaw_angle)
+            last = (s < 0.0) & (s > -PUSH_DEPTH_MM) & ~self.neck
+            if not last.any():
+                break
+            pushed |= last
+            posed = posed.copy()
+            posed[last] += (CLEARANCE_MM - s[last])[:, None] * n[last]
         after = self._inside(self.guard.signed(posed, jaw_angle)[0])
         return posed, {"before_clearance": before, "clearance_mm": CLEARANCE_MM, "vertices_pushed": int(pushed.sum()),
                        "triangles_turned_by_push": int(folded(Mesh(start, self.head.faces),

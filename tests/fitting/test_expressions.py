@@ -221,11 +221,13 @@ def test_the_neck_and_the_back_of_the_head_stay_put(poser_parts, expressions, te
 def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, template):
     """With the skull (the mandible turned with the jaw), every preset's skin ends outside the bone; what was
     pushed out is recorded. Intrusions deeper than PUSH_DEPTH_MM are left and reported (a capture's mouth corner
-    driven through the teeth: pushing it out along the bone turns the lips' triangles)."""
+    driven through the teeth: pushing it out along the bone turns the lips' triangles). On the sample there are
+    none: every preset ends with no vertex in the bone (measured; the smile kept 4 at 0.13 mm, pulled back in by
+    their neighbours' spread, before what the rounds leave was pushed out on its own)."""
     poser = _poser(poser_parts, expressions, template)
     for name in PRESETS:
         bone = poser.pose(expressions.shape_weights(name)).info["bone"]
-        assert bone["vertices_inside_bone"] <= max(1, bone["before_clearance"]["vertices_inside_bone"] // 10), bone
+        assert bone["vertices_inside_bone"] == 0, (name, bone)
         cleared = bone["before_clearance"]["vertices_inside_bone"] - bone["vertices_inside_bone"]
         assert bone["vertices_pushed"] >= cleared, bone
     # The guard's own test: a point pushed 5 mm into the vault is inside, 5 mm out of it is outside.
