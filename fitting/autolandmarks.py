@@ -65,6 +65,7 @@ from facerecon.fitting.skull_atlas import CRANIUM, MANDIBLE, SkullAtlas, load_at
 from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
 from facerecon.volume.progress import Progress, scaled, tick
+from facerecon.volume.sample import interpolated
 
 __all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView",
            "atlas_from_reference", "gonial_angle", "registered_orientation"]
@@ -525,8 +526,7 @@ def _infradentale(surf: _Surface, volume: Volume, pog_h: np.ndarray):
     if len(prof) < 5:
         return None, 0.0, "infradentale: no midline profile above the pogonion"
     beneath = np.concatenate([prof - np.array([0.0, d, 0.0]) for d in (1.0, 1.5, 2.0)])
-    ijk = volume.lps_to_index(surf.frame.point(beneath))
-    hu = ndimage.map_coordinates(volume.hu, ijk[:, ::-1].T, order=1, mode="nearest").reshape(3, -1).max(0)
+    hu = interpolated(volume, surf.frame.point(beneath), beyond="nearest").reshape(3, -1).max(0)
     enamel = np.flatnonzero(hu >= ENAMEL_HU)
     if len(enamel) and enamel[0] > 0:
         i = int(enamel[0])

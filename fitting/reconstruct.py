@@ -12,12 +12,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from facerecon.volume.errors import FaceReconError
 from facerecon.volume.mesh import Mesh
 from facerecon.volume.model import Volume
+from facerecon.volume.sample import interpolated
 
 from .extra import extra_skull_points, partner_rays, skin_partners
 from .face_model import FACE_MODELS, fit_face_model, moved_points, shipped_face_model
@@ -139,8 +139,7 @@ def ct_signed(volume: Volume, bone_level: float, points: np.ndarray, distance: n
     """`distance` (N,) from `points` to the skull surface, negative where the CT there is bone: a value at or
     above `bone_level` within BONE_REACH_MM of the surface (bone-valued CT farther off is not this skull's bone:
     a dense skin rind — the frozen sample's is above the bone level —, bone the isolation left out, metal)."""
-    ijk = volume.lps_to_index(points)
-    hu = ndimage.map_coordinates(volume.hu, ijk[:, ::-1].T, order=1, mode="constant", cval=float(volume.hu.min()))
+    hu = interpolated(volume, points)
     return np.where((hu >= bone_level) & (distance <= BONE_REACH_MM), -distance, distance)
 
 

@@ -113,9 +113,17 @@ def reslice(volume: Volume, plane: Plane, position_mm: float) -> Slice:
     du, dv = plane.right * step, plane.down * step
     rows, cols = np.mgrid[0:n_row, 0:n_col]
     pts = origin + cols.reshape(-1, 1) * du + rows.reshape(-1, 1) * dv
-    ijk = volume.lps_to_index(pts)
-    vals = ndimage.map_coordinates(volume.hu, ijk[:, ::-1].T, order=1, mode="constant", cval=float(volume.hu.min()))
+    vals = interpolated(volume, pts)
     return Slice(vals.reshape(n_row, n_col).astype(volume.hu.dtype, copy=False), origin, du, dv)
+
+
+def interpolated(volume: Volume, points_lps: np.ndarray, *, beyond: str = "lowest") -> np.ndarray:
+    """(N,) trilinear values at LPS points; beyond the volume its lowest value (air), or with ``beyond="nearest"``
+    the nearest edge voxel's."""
+    ijk = volume.lps_to_index(np.atleast_2d(points_lps))[:, ::-1].T
+    if beyond == "nearest":
+        return ndimage.map_coordinates(volume.hu, ijk, order=1, mode="nearest")
+    return ndimage.map_coordinates(volume.hu, ijk, order=1, mode="constant", cval=float(volume.hu.min()))
 
 
 def value_at(volume: Volume, points_lps: np.ndarray) -> np.ndarray:

@@ -21,6 +21,7 @@ from .mesh import Mesh
 from .metal import calm_metal_streaks
 from .model import Volume
 from .progress import Progress, tick
+from .sample import interpolated
 
 #: Bone level as a fraction of the soft-tissue/air gap above the soft-tissue mode. On a calibrated scanner the
 #: gap is ~1000 HU and this gives ~+400 HU, the usual level for skulls that keeps thin orbital and nasal bone
@@ -177,11 +178,8 @@ def outward_fraction(mesh: Mesh, volume: Volume, *, samples: int = 4000, seed: i
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
     delta = 0.5 * float(volume.spacing.min())
 
-    def value_at(points: np.ndarray) -> np.ndarray:
-        ijk = volume.lps_to_index(points)
-        return ndimage.map_coordinates(volume.hu, ijk[:, ::-1].T, order=1, mode="nearest")
-
-    outside, inside = value_at(centre + delta * normal), value_at(centre - delta * normal)
+    outside = interpolated(volume, centre + delta * normal, beyond="nearest")
+    inside = interpolated(volume, centre - delta * normal, beyond="nearest")
     decided = outside != inside
     if not np.any(decided):
         return 1.0
