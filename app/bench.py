@@ -294,9 +294,8 @@ def bench_landmarks_held_out(planning) -> tuple[dict[str, float], dict]:
     seconds, info = {}, {}
     info["rt-head-chus082_held_out"] = landmark_errors(planning.detection, planning_ref)
     t = time.perf_counter()
-    made_for, reg = planning.skull_registration or (None, None)
     from_planning = atlas_from_reference(load_atlas(), planning.surfaces.skull, planning_ref,
-                                         registration=reg if made_for is planning.surfaces.skull else None)
+                                         registration=planning.registration)
     seconds["landmarks_held_out.build_reference_skull"] = time.perf_counter() - t
     info["sample_held_out"] = landmark_errors(
         detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=from_planning, volume=sample.volume),

@@ -386,15 +386,12 @@ class CaseController(QObject):
                                                    records.case_globes(self.case)))
         return self._poser[1]
 
-    def _registered(self) -> bool:
-        made_for, _ = self.case.skull_registration or (None, None)
-        return self.case.surfaces is not None and made_for is self.case.surfaces.skull
 
     def set_expression(self, weights: dict[str, float], *, clear_bone: bool = True) -> None:
         """Show the fitted head with the shapes' `weights` ({}: as fitted); the skin is kept out of the bone
         unless `clear_bone` is off (while a slider moves)."""
         self.expression = dict(weights)
-        if self.expression and self.case.reconstruction is not None and not self._registered() \
+        if self.expression and self.case.reconstruction is not None and self.case.registration is None \
                 and "register" not in [self.busy, *(n for n, _ in self._queue)]:
             # A case read back from its folder has its skull but not the registration that finds the condyles
             # and the mandible: made once, off the GUI thread; the head is posed again when it is there.

@@ -335,6 +335,13 @@ class Case:
                                   face_model=f.face_model)  # fmt: skip
 
     @property
+    def registration(self) -> Registration | None:
+        """The reference skull's registration to the case's skull as it is now (None when none was made, or it was
+        made on a skull the case no longer has)."""
+        made_for, reg = self.skull_registration or (None, None)
+        return reg if self.surfaces is not None and made_for is self.surfaces.skull else None
+
+    @property
     def table(self) -> DepthTable:
         return _table(self.table_choice.table, self.table_choice.csv)
 

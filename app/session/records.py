@@ -410,9 +410,8 @@ def case_hinge(case: Case) -> Hinge | None:
     """The jaw's hinge of the case's skull: through the CT's condyles, the reference skull's condyle tops carried
     by the registration that isolated the skull (none when the isolation was skipped: a phantom, a bone surface
     the reference does not fit)."""
-    made_for, reg = case.skull_registration or (None, None)
-    surfaces = case.surfaces
-    if reg is None or surfaces is None or made_for is not surfaces.skull:
+    reg, surfaces = case.registration, case.surfaces
+    if reg is None:
         return None
     if surfaces.info.get("skull", {}).get("isolation", {}).get("skipped"):
         return None

@@ -114,9 +114,8 @@ def register(case: Case, *, progress: Progress | None = None, cancel: CancelToke
     """The reference skull registered to the case's skull (what tells the mandible and its condyles apart): the
     extraction's, or made again for a skull read back from a case folder (~10 s)."""
     surfaces = extract(case, progress=progress, cancel=cancel)
-    made_for, reg = case.skull_registration or (None, None)
-    if reg is not None and made_for is surfaces.skull:
-        return reg
+    if case.registration is not None:
+        return case.registration
     t0 = time.perf_counter()
     reg = register_atlas(load_atlas(), surfaces.skull, DetectOptions(axes_known=case.axes_known),
                          progress=monitor(progress, cancel))  # fmt: skip
@@ -141,10 +140,9 @@ def detect(case: Case, *, progress: Progress | None = None, cancel: CancelToken 
         load(case)  # the field of view (a no-op when extract read the CT)
         start = 0.6
     t = time.perf_counter()
-    made_for, reg = case.skull_registration or (None, None)
     det = detect_landmarks(case.surfaces.skull, field_of_view=case.field_of_view, atlas=load_atlas(),
                            options=DetectOptions(axes_known=case.axes_known),
-                           registration=reg if made_for is case.surfaces.skull else None, volume=case.volume,
+                           registration=case.registration, volume=case.volume,
                            progress=scaled(mon, start, 1.0))  # fmt: skip
     mon(1.0, "landmarks placed")
     lm = det.landmarks

@@ -179,10 +179,9 @@ def test_the_other_way_round_the_incisors_are_found_in_the_ct(planning_case):
 
     sample = Case.open(resource_path("samples", "vhf", "vhf_head_1mm.mha"))
     skull = steps.extract(sample).skull
-    made_for, reg = planning_case.skull_registration
     ref = read_markups(resource_path("references", "rt-head-chus082", "skull_landmarks.mrk.json"))
     atlas = atlas_from_reference(load_atlas(), planning_case.surfaces.skull, ref,
-                                 registration=reg if made_for is planning_case.surfaces.skull else None)  # fmt: skip
+                                 registration=planning_case.registration)  # fmt: skip
     sample_ref = read_markups(resource_path("samples", "vhf", "skull_landmarks.mrk.json"))
     det = detect_landmarks(skull, field_of_view=sample.field_of_view, atlas=atlas, volume=sample.volume)
     e = landmark_errors(det, sample_ref)
