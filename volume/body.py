@@ -80,12 +80,6 @@ class Body:
     mask_points: np.ndarray  # (N, 3) LPS mm: the centres of the mask's voxels standing off the body (may be empty)
 
 
-def body_mask(volume: Volume, level: float, **options: float) -> tuple[np.ndarray, dict[str, Any]]:
-    """The body's voxels and the summary of :func:`find_body`."""
-    body = find_body(volume, level, **options)
-    return body.voxels, body.info
-
-
 def find_body(volume: Volume, level: float, *, thin_mm: float = THIN_MM, core_mm: float = CORE_MM,
               wide_mm: float = WIDE_MM, dense_hu: float = DENSE_HU) -> Body:  # fmt: skip
     """The patient's body at iso-level `level`, a summary of what was left out (see the module's notes), and

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from facerecon.volume.body import body_mask, neck_cut
+from facerecon.volume.body import find_body, neck_cut
 from facerecon.volume.surfaces import extract_surfaces
 from tests.phantoms import SOFT_HU, Ellipsoid, head_phantom
 
@@ -60,7 +60,8 @@ def planning():
 
 def test_mask_holder_and_bite_block_are_left_out(planning):
     ph, vol, (shell, plate, bar, _) = planning
-    body, info = body_mask(vol, -480.0)
+    found = find_body(vol, -480.0)
+    body, info = found.voxels, found.info
     assert info["mask"]["found"] and info["mask"]["ml"] > 20
     head = ph.volume.hu > -480
 
@@ -86,7 +87,7 @@ def test_the_face_under_a_mask_keeps_its_nose():
     made for, a face whose front the mask's pressed parts join to itself all round the head, is the real planning
     CT's: `tests/app/test_clinical.py` checks its nose.)"""
     ph, vol, (shell, _, bar, _, organ) = _planning_ct(nose=True)
-    body, info = body_mask(vol, -480.0)
+    body = find_body(vol, -480.0).voxels
     pts = vol.index_to_lps(np.argwhere(vol.hu > -480)[:, ::-1] * 1.0)
     in_nose = (organ.distance(pts) < -1.0) & (ph.skin.distance(pts) > 0)  # its voxels outside the head
     kept = body[tuple(np.argwhere(vol.hu > -480)[in_nose].T)]
@@ -124,7 +125,7 @@ def test_the_skin_under_a_mask_lies_on_the_skin(planning):
 
 def test_no_neck_cut_on_a_head_only_scan(planning):
     ph, vol, _ = planning
-    body, _ = body_mask(ph.volume, -480.0)
+    body = find_body(ph.volume, -480.0).voxels
     cut, info = neck_cut(ph.volume, body)
     assert cut is None and not info["cut"]
 
