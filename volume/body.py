@@ -3,7 +3,8 @@ holders, a bite block, cables.
 
 Planning CTs show the patient in treatment position: a perforated mask (a few hundred HU above air, a couple of mm
 thick) pressed onto the face, the head on a holder on the couch, often a bite block in the mouth. At the skin's
-level all of it is one connected piece with the skin. It is taken apart by thickness, in two scales:
+level all of it is one connected piece with the skin. It is taken apart by thickness, in two scales, and then
+by what enters it from outside:
 
 1. **Thin things** — what a ball of radius `thin_mm` (2.5 mm, at least the largest voxel step) cannot fit into —
    form the mask, the couch's and holders' shells, cables, and the skin's own thin edges (ear rims, nostrils).
@@ -17,6 +18,9 @@ level all of it is one connected piece with the skin. It is taken apart by thick
    the core's reach (nose, ears, lips, the face's front wherever the core's rounding cut into it; a holder plate
    or couch reaches further), and dense pieces covered by them (nasal bones, the alveolar rim — not a bite
    block's outer part standing in the air).
+3. **Objects entering it** — a dense piece left out that stands more than STANDS_OUT_MM out of the body and
+   touches it (a bite block, a pin) is followed in through its own material and the skin closed over where it
+   entered (:func:`_entering_objects`): between lips held apart by a block, the lips stay and the block does not.
 
 Where the mask lies on the skin it cannot be told from skin by density; the voxels of its free parts
 (:attr:`Body.mask_points`) tell where it is, and :func:`facerecon.volume.mask.skin_under_mask` takes its lattice
@@ -43,6 +47,9 @@ MASK_MIN_ML = 20.0  # a head mask 2 mm thick over 300 cm2 is 60 ml
 COARSE_MM = 2.0  # the core is found on a grid about this fine (its scale is 10 mm)
 FEATURE_MM = 40.0  # a nose stands 20-35 mm out from the cheeks; a plate or couch reaching further is not the body
 WORK_MM = 2.0  # the whole body step works on a grid no finer than about this
+STANDS_OUT_MM = 10.0  # a bite block, pin or plug stands this far out of the body; its own dense bits lie under skin
+ENTERING_MM = 20.0  # such an object is followed this deep into the body: lips are 10-15 mm thick
+MIN_OBJECT_ML = 0.02  # 20 voxels of 1 mm3; a pin 2 mm thick standing 10 mm out is 0.03 ml
 
 
 def _edt(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
@@ -148,9 +155,12 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
     near, around = _fine(from_core <= reach, step, hu.shape), _fine(from_core <= reach + 2 * cspacing.max(), step,
                                                                     hu.shape)  # fmt: skip
     body = kept & near
-    attach, features = _features(hu, inside, body, kept & ~near, around, _fine(from_core, step, hu.shape) - reach,
-                                 dense_hu)  # fmt: skip
+    beyond = _fine(from_core, step, hu.shape) - reach
+    attach, features = _features(hu, inside, body, kept & ~near, around, beyond, dense_hu)
     body |= attach
+    body, entering = _entering_objects(hu, body, inside & ~body & (hu > dense_hu), beyond, spacing, dense_hu)
+    for obj in entering["objects"]:
+        obj["centre_lps_mm"] = volume.index_to_lps(np.asarray(obj.pop("centre_kji"))[::-1]).round(1).tolist()
     vox = float(np.prod(spacing)) / 1000.0  # ml per voxel
     # A mask: wide thin pieces lying on the body (most of them within MASK_GAP_MM of its surface); couch and
     # holder shells lie further off.
@@ -176,6 +186,7 @@ def _body_mask(volume: Volume, level: float, thin_mm: float, core_mm: float, wid
         "features_ml": round((features["soft_voxels"] + features["dense_voxels"]) * vox, 1),
         "detached_ml": round((features["far_soft_voxels"] + features["exposed_dense_voxels"]) * vox, 1),
         "exposed_dense_ml": round(features["exposed_dense_voxels"] * vox, 1),
+        "entering_objects": entering,
         "body_ml": round(float(body.sum()) * vox, 1),
         "seconds": round(time.perf_counter() - t0, 2),
     }
@@ -221,6 +232,63 @@ def _features(hu: np.ndarray, inside: np.ndarray, body: np.ndarray, rest: np.nda
         kept_dense[sl] = covered[dlabels]
     counts |= {"dense_voxels": int(kept_dense.sum()), "exposed_dense_voxels": int((dense & ~kept_dense).sum())}
     return out | kept_dense, counts
+
+
+def _entering_objects(hu: np.ndarray, body: np.ndarray, left_out: np.ndarray, beyond: np.ndarray,
+                      spacing: np.ndarray, dense_hu: float) -> tuple[np.ndarray, dict[str, Any]]:  # fmt: skip
+    """The body without the inner parts of dense objects entering it from outside (a bite block between the
+    lips, a pin, an ear plug), and a summary (`objects`: each one's centre, array index (k, j, i)).
+
+    A dense piece left out of the body (`left_out`) that touches it and stands more than STANDS_OUT_MM out of
+    the body's reach (a bite block's outer part; the body's own dense bits lie under its skin) is followed into
+    the body through voxels of its own material (denser than `dense_hu`, no denser than the piece itself), at
+    most ENTERING_MM from it. What it leaves is closed again wherever a ball wider than the object's thickness
+    cannot enter from outside (Slicer's "closing (fill holes)"): between lips held apart by a block the skin is
+    capped where the lips curve apart, and nothing of the block stands out of it."""
+    structure = np.ones((3, 3, 3), bool)
+    labels, n = ndi.label(left_out, structure=structure)
+    summary: dict[str, Any] = {"method": f"dense pieces touching the body and standing over {STANDS_OUT_MM:g} mm "
+                                         f"out of it, followed {ENTERING_MM:g} mm in through their own material; "
+                                         "the gap closed by a ball wider than the object",
+                               "objects": []}  # fmt: skip
+    if n == 0:
+        return body, summary
+    boxes = ndi.find_objects(labels)
+    vox = float(np.prod(spacing)) / 1000.0
+    out_body = body
+    for i, box in enumerate(boxes, start=1):
+        grown_box = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in box)
+        piece = labels[grown_box] == i
+        if piece.sum() * vox < MIN_OBJECT_ML or beyond[grown_box][piece].max() <= STANDS_OUT_MM or \
+                not (ndi.binary_dilation(piece, structure=structure) & body[grown_box]).any():  # fmt: skip
+            continue
+        top = float(np.percentile(hu[grown_box][piece], 99.5))
+        thickness = 2.0 * float(_edt(np.pad(piece, 1), spacing).max())
+        radius = 0.5 * thickness + float(spacing.max())
+        pad = np.ceil((ENTERING_MM + radius) / spacing).astype(int) + 2
+        sl = tuple(slice(max(b.start - p, 0), min(b.stop + p, n_)) for b, p, n_ in zip(box, pad, hu.shape,
+                                                                                       strict=True))  # fmt: skip
+        seeds, h, b = labels[sl] == i, hu[sl], out_body[sl]
+        material = (b & (h > dense_hu) & (h <= top) & (_edt(~seeds, spacing) <= ENTERING_MM)) | seeds
+        mlabels, _ = ndi.label(material, structure=structure)
+        ids = np.unique(mlabels[seeds])
+        inner = np.isin(mlabels, ids[ids > 0]) & b
+        if not inner.any():
+            continue
+        without = b & ~inner
+        cap = (_edt(_edt(~without, spacing) <= radius, spacing) > radius) & inner
+        if out_body is body:
+            out_body = body.copy()
+        out_body[sl] = without | cap
+        centre = np.argwhere(labels[box] == i).mean(0) + [b.start for b in box]
+        summary["objects"].append({"centre_kji": centre.round(1).tolist(),
+                                   "outside_ml": round(float(piece.sum()) * vox, 2),
+                                   "stands_out_mm": round(float(beyond[grown_box][piece].max()), 1),
+                                   "material_hu_up_to": round(top, 1), "thickness_mm": round(thickness, 1),
+                                   "inside_removed_ml": round(float((inner & ~cap).sum()) * vox, 2),
+                                   "inside_capped_ml": round(float(cap.sum()) * vox, 2),
+                                   "cap_radius_mm": round(radius, 1)})  # fmt: skip
+    return out_body, summary
 
 
 SHOULDER_RATIO = 1.6  # a slice this much wider than the head is below the neck (shoulders)

@@ -126,6 +126,11 @@ def left_out(info: dict[str, Any]) -> list[str]:
         out.append(f"a thermoplastic mask ({body['mask']['ml']:.0f} ml{lattice})")
     if body.get("other_wide_thin_ml", 0) > 20:
         out.append(f"couch and holder shells ({body['other_wide_thin_ml']:.0f} ml)")
+    objects = (body.get("entering_objects") or {}).get("objects") or []
+    if objects:
+        out.append(f"{len(objects)} object{'s' if len(objects) > 1 else ''} entering the body, e.g. a bite block "
+                   f"({sum(o['outside_ml'] + o['inside_removed_ml'] for o in objects):.1f} ml; the skin closed "
+                   "over where it entered)")
     if body.get("neck", {}).get("cut"):
         out.append(f"the bone below the neck ({body['neck']['cut_mm_below_top']:.0f} mm below the top of the head)")
     if iso.get("triangles_other"):

@@ -36,10 +36,23 @@ def test_what_is_not_the_patient_is_left_out(planning_case):
     # lowered by more than 0.5 mm, 90th percentile 1.1 mm in reach of the mask, at most its 3 mm).
     under = info["skin"]["under_mask"]
     assert under["applied"] and under["lowered_more_than_0.5mm_cm2"] > 300
+    # The bite block (6 mm thick, 32 mm out of the lips) followed in between the lips and the skin closed over it:
+    # the skin over it stands no further out than the lower lip's front (measured 1.1 mm in front of it: the cap
+    # rounds over the 3 mm slices the block's edge lies in).
+    (block,) = body["entering_objects"]["objects"]
+    assert block["stands_out_mm"] > 20 and block["outside_ml"] > 0.5
+    c = np.asarray(block["centre_lps_mm"])
+    ahead = (np.abs(skin[:, 0] - c[0]) < 10) & (skin[:, 1] < c[1] + 40)
+
+    def front(low: float, high: float) -> float:
+        return float(skin[ahead & (skin[:, 2] > c[2] + low) & (skin[:, 2] < c[2] + high), 1].min())
+
+    assert front(-15, -3) - front(-3, 3) < 1.5
     from facerecon.session.records import left_out
 
     told = left_out(info)  # what `extract` prints and the workstation shows after extracting
     assert "lattice taken off the skin" in told[0] and any("couch" in t for t in told)
+    assert any("bite block" in t for t in told)
     assert 0.5 < under["lowered_mm"]["p90_in_zone"] < 2.0 and under["lowered_mm"]["max"] <= 3.0
 
 

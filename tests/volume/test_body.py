@@ -73,9 +73,14 @@ def test_mask_holder_and_bite_block_are_left_out(planning):
     # plate within the core's reach of the head stays (2 % of it, within 12 mm of the skin); the rest goes.
     share, depth = kept(plate)
     assert share < 0.03 and depth.max() < 12.5
-    # Of the bite block only its stub at the lips stays (within 2.5 mm: the ramp of the skin).
+    # The bite block is followed into the head and the skin closed over where it entered: of its outer part
+    # nothing stands out of the skin by more than a voxel (the partial-volume ramp; measured 1.4 mm, 2 % of the bar;
+    # cut at the core's reach alone it was 2.5 mm, 6 %), and the report says what was taken.
     share, depth = kept(bar)
-    assert share < 0.1 and depth.max() < 2.5
+    assert share < 0.04 and depth.max() < vol.spacing.max() + 0.1
+    (block,) = info["entering_objects"]["objects"]
+    assert block["stands_out_mm"] > 30 and block["inside_removed_ml"] + block["inside_capped_ml"] > 0.05
+    assert abs(block["centre_lps_mm"][2] - (ph.skin.center[2] - 35.0)) < 3.0  # at the mouth
     # Of the mask what lies on the skin (the front) or in the plate stays, about a tenth.
     share, _ = kept(shell)
     assert share < 0.15
