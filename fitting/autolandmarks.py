@@ -68,7 +68,7 @@ from facerecon.volume.progress import Progress, scaled, tick
 from facerecon.volume.sample import interpolated
 
 __all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView",
-           "atlas_from_reference", "gonial_angle", "registered_orientation"]
+           "atlas_from_reference", "carried_directions", "gonial_angle", "registered_orientation"]
 
 #: Helper points of the reference skull that are not catalogue landmarks.
 HELPERS = ("po_L", "po_R", "cd_L", "cd_R")
@@ -329,6 +329,28 @@ def atlas_from_reference(atlas: SkullAtlas, skull: Mesh, reference: LandmarkSet,
                                              "registration": reg.info}}  # fmt: skip
     return SkullAtlas(atlas.mesh, atlas.part, LandmarkSet(names, np.array(points), descriptions=desc), atlas.guides,
                       info)  # fmt: skip
+
+
+def carried_directions(atlas: SkullAtlas, registration: Registration,
+                       normal_radius_mm: float = 5.0) -> dict[str, tuple[float, float, float]]:  # fmt: skip
+    """Per catalogue landmark of `atlas`, its depth direction on the reference skull (the fit's own rule,
+    :func:`.reconstruct.depth_directions`, at `normal_radius_mm`) carried onto the registered skull: the
+    registration's motion of the landmark's part and its field, applied to the landmark and to a point 2 mm out
+    along the direction (unit vectors, LPS). The fit takes them as `ReconstructOptions.reference_directions`."""
+    from .reconstruct import ReconstructOptions, SkullContext, depth_directions
+
+    names = [n for n in skull_landmark_ids() if n in atlas.landmarks]
+    if not names:
+        return {}
+    points = np.array([atlas.landmarks[n] for n in names])
+    own = depth_directions(SkullContext(atlas.mesh), ReconstructOptions(normal_radius_mm=normal_radius_mm), names,
+                           points)  # fmt: skip
+    out = {}
+    for name, p, n in zip(names, points, own, strict=True):
+        a, b = registration.forward(np.array([p, p + 2.0 * n]), atlas.part_of(name))
+        v = (b - a) / np.linalg.norm(b - a)
+        out[name] = (float(v[0]), float(v[1]), float(v[2]))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -35,6 +35,9 @@ HINTED_SKIN_ONLY = ("al_L", "al_R", "prn", "ch_L", "ch_R")
 BONE_REACH_MM = 15.0
 #: A depth ray that meets the skull again this close after leaving it points back into the head (depth_directions).
 BONE_AGAIN_MM = 10.0
+#: A skull normal this far from the reference skull's direction at the same landmark is not trusted: a table depth
+#: laid 45° off the direction it was measured in crosses the tissue layer on a path 1.4 times as long.
+REFERENCE_MAX_DEG = 45.0
 
 
 class ReconstructionError(FaceReconError, ValueError):
@@ -81,6 +84,10 @@ class ReconstructOptions:
     clearance_mm: float = 1.0
     #: The statistical face prior fitted before the warp (:mod:`.face_model`): "ict" or "none".
     face_model: str = "none"
+    #: Per landmark, the direction its depth is measured in on the reference skull, carried onto this skull by the
+    #: registration (:func:`.autolandmarks.carried_directions`): a skull normal further from it than
+    #: REFERENCE_MAX_DEG is not trusted (see :func:`depth_directions`).
+    reference_directions: dict[str, tuple[float, float, float]] = field(default_factory=dict)
 
 
 @dataclass
@@ -232,6 +239,13 @@ def depth_directions(ctx: SkullContext, options: ReconstructOptions, names: list
     1.9 mm, its normal 115° from outward). Such a direction is made again from the faces that face away from the
     skull's centre only, or, if that ray too meets the bone, taken as the direction from the centre (radial);
     `notes` says which.
+
+    Where a landmark's direction on the reference skull is known (`options.reference_directions`) and the two
+    disagree by more than REFERENCE_MAX_DEG, one of them looks into a cavity or along the bone: the one pointing
+    more away from the skull's centre is taken, as above. On rt-head-chus082 the reference's wins at a supramentale
+    whose 5 mm take in the alveolar crest above it (the normal pointed up through the lip into the mouth), at both
+    inferior malar points (normals facing the mouth) and at a suborbital point (facing up into the orbit); on the
+    sample the skull's own normals win where the reference's coarser mesh turns (menton, spm2, sd).
     """
     normals = ctx.normals_at(points_lps, options.normal_radius_mm)
     points_lps = np.atleast_2d(np.asarray(points_lps, float))
@@ -254,6 +268,20 @@ def depth_directions(ctx: SkullContext, options: ReconstructOptions, names: list
                          f"used instead ({angle:.0f}° from it)")  # fmt: skip
         normals[k] = n
     for k, name in enumerate(names):
+        ref = options.reference_directions.get(name)
+        if ref is None or name in options.direction_overrides:
+            continue
+        ref = np.asarray(ref, float) / np.linalg.norm(ref)
+        angle = float(np.degrees(np.arccos(np.clip(normals[k] @ ref, -1.0, 1.0))))
+        radial = points_lps[k] - ctx.centre
+        radial /= np.linalg.norm(radial)
+        if angle > REFERENCE_MAX_DEG and ref @ radial > normals[k] @ radial:
+            normals[k] = ref
+            if notes is not None:
+                notes.append(f"{name}: the skull normal is {angle:.0f}° from the reference skull's direction there "
+                             f"(more than {REFERENCE_MAX_DEG:g}°) and points less away from the skull's centre; "
+                             "the reference's direction used")  # fmt: skip
+    for k, name in enumerate(names):
         if name in options.direction_overrides:
             v = np.asarray(options.direction_overrides[name], float)
             normals[k] = v / np.linalg.norm(v)
@@ -268,11 +296,12 @@ def check_options(options: ReconstructOptions) -> None:
         raise ReconstructionError(f"`normal_radius_mm` must be a number of mm in (0, 50], got {r!r}")
     if options.face_model not in FACE_MODELS:
         raise ReconstructionError(f"`face_model` must be one of {', '.join(FACE_MODELS)}; got {options.face_model!r}")
-    for name, v in options.direction_overrides.items():
-        a = np.asarray(v, float)
-        if a.shape != (3,) or not np.all(np.isfinite(a)) or not np.any(a):
-            raise ReconstructionError(f"`direction_overrides` for {name!r} must be 3 finite numbers, not all zero; "
-                                      f"got {v!r}")  # fmt: skip
+    for what, given in (("direction_overrides", options.direction_overrides),
+                        ("reference_directions", options.reference_directions)):  # fmt: skip
+        for name, v in given.items():
+            a = np.asarray(v, float)
+            if a.shape != (3,) or not np.all(np.isfinite(a)) or not np.any(a):
+                raise ReconstructionError(f"`{what}` for {name!r} must be 3 finite numbers, not all zero; got {v!r}")
 
 
 def reconstruct(

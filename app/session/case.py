@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from facerecon.fitting.autolandmarks import LOW_CONFIDENCE, Detection, FieldOfView, Registration
+from facerecon.fitting.autolandmarks import LOW_CONFIDENCE, Detection, FieldOfView, Registration, carried_directions
 from facerecon.fitting.evaluate import Evaluation
 from facerecon.fitting.hints import GUIDE_POINTS, GuideError, Guides, HintOptions
 from facerecon.fitting.landmarks import LandmarkError, LandmarkSet, load_catalogue, skull_landmark_ids
@@ -31,6 +31,7 @@ from facerecon.fitting.reconstruct import (
     check_exclusions,
     check_options,
 )
+from facerecon.fitting.skull_atlas import load_atlas
 from facerecon.fitting.tables import DepthTable, load_table
 from facerecon.fitting.template import Template, load_template
 from facerecon.volume.files import readable
@@ -178,6 +179,9 @@ class Case:
         self._revision = {"landmarks": 0, "guides": 0}
         self._made: dict[str, dict[str, int]] = {}
         self._skull_context: SkullContext | None = None
+        self._reference_directions: tuple[Registration, float, dict] | None = None
+        #: The reference directions a saved fit used, for a case read back without its registration.
+        self.recorded_reference_directions: dict[str, tuple[float, float, float]] = {}
         self.volume_key: tuple | None = None  # (input, series) the volume was read from
 
     @classmethod
@@ -332,7 +336,20 @@ class Case:
         return ReconstructOptions(sex=t.sex, build=t.build, exclude=t.exclude, allow_fallback=t.allow_fallback,
                                   normal_radius_mm=f.normal_radius_mm, extra_landmarks=f.extra_landmarks,
                                   hints=f.hints, direction_overrides=dict(f.direction_overrides),
-                                  face_model=f.face_model)  # fmt: skip
+                                  face_model=f.face_model,
+                                  reference_directions=self.reference_directions())  # fmt: skip
+
+    def reference_directions(self) -> dict[str, tuple[float, float, float]]:
+        """The reference skull's depth directions carried onto this skull by its registration, made once per
+        registration and normal radius; without one, those a saved fit recorded (a case read back from a folder
+        fits as it did), else none."""
+        reg, radius = self.registration, self.fit_choice.normal_radius_mm
+        if reg is None:
+            return dict(self.recorded_reference_directions)
+        held = self._reference_directions
+        if held is None or held[0] is not reg or held[1] != radius:
+            held = self._reference_directions = (reg, radius, carried_directions(load_atlas(), reg, radius))
+        return held[2]
 
     @property
     def registration(self) -> Registration | None:

@@ -165,7 +165,8 @@ def case_document(case: Case, hashes: dict[str, str]) -> dict[str, Any]:
         "fit": {"hints": None if f.hints is None else f.hints.__dict__, "extra_landmarks": f.extra_landmarks,
                 "normal_radius_mm": f.normal_radius_mm, "direction_overrides": [[k, list(v)] for k, v in
                                                                                 f.direction_overrides],
-                "depths_from_ct": f.depths_from_ct, "face_model": f.face_model},  # fmt: skip
+                "depths_from_ct": f.depths_from_ct, "face_model": f.face_model,
+                "reference_directions": {k: list(v) for k, v in case.reference_directions().items()}},  # fmt: skip
         "template": {"version": case.template.info.get("version"), "source": case.template.info.get("source")},
         "landmarks": {n: {"status": lm.status, "point_lps": lm.point_lps, "confidence": lm.confidence,
                           "reason": lm.reason} for n, lm in case.landmarks.items()},  # fmt: skip
@@ -271,6 +272,7 @@ def _case_from(doc: dict[str, Any], folder: Path) -> Case:
                       bool(f.get("depths_from_ct", False)), f.get("face_model", "none")),
     )
     case.input_record = inp
+    case.recorded_reference_directions = _directions(f.get("reference_directions"))
     if doc.get("field_of_view"):
         fov = doc["field_of_view"]
         case.field_of_view = FieldOfView(np.asarray(fov["ijk_to_lps"], float), tuple(fov["shape_ijk"]))
@@ -380,6 +382,11 @@ def check_sealed(folder: Path, record: dict[str, Any], record_name: str, names: 
                                   "from another run); run the command again")  # fmt: skip
 
 
+def _directions(recorded: dict[str, Any] | None) -> dict[str, tuple[float, float, float]]:
+    """Reference directions as a record keeps them (name -> [x, y, z]); a record from before them has none."""
+    return {str(k): (float(v[0]), float(v[1]), float(v[2])) for k, v in (recorded or {}).items()}
+
+
 def case_from_extract_folder(folder: str | Path) -> tuple[Case, dict[str, Any]]:
     """A case holding the surfaces a `facerecon extract` folder has (its CT is not read); returns it and the
     extract record."""
@@ -440,6 +447,7 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
     except (KeyError, TypeError) as exc:
         raise CaseFolderError(f"{record_path}: not a reconstruction record ({exc})") from None
     case.input_record = {k: v for k, v in record["input"].items() if k != "format"}
+    case.recorded_reference_directions = _directions(p.get("reference_directions"))
     case.set_landmark_set(landmarks, {"kind": "file", "path": str(folder / "skull_landmarks.mrk.json")})
     # The guides the fit used (a file named in the record, or the measured ones the folder keeps), for a fit
     # made again with the same choices (the perfect-depth decomposition).

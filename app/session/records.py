@@ -325,6 +325,8 @@ def reconstruction_record(case: Case, outputs: dict[str, str], timings: dict[str
             "normal_radius_mm": f.normal_radius_mm, "extra_landmarks": f.extra_landmarks,
             "direction_overrides": {k: list(v) for k, v in f.direction_overrides},
             "depths_from_ct": f.depths_from_ct, "face_model": f.face_model,
+            # The reference skull's depth directions on this skull (a skull normal far from one may give way).
+            "reference_directions": {k: list(v) for k, v in case.reference_directions().items()},
             "hints": None if f.hints is None else f.hints.__dict__, "series_uid": case.extract_choice.series_uid,
             "thresholds": case.surfaces.thresholds.as_dict(), "skull_triangles": case.surfaces.skull.n_triangles,
             # Unrounded, so that `evaluate` on this folder extracts the very skin this fit saw (a level 0.005 HU

@@ -120,6 +120,33 @@ def test_the_fitted_face_keeps_its_nose_on_a_resorbed_maxilla(planning_case):
     assert (tip - n) @ frame["anterior"] > 25.0, tip
 
 
+def test_depth_rays_look_out_of_the_face_where_the_skull_normal_does_not(planning_case):
+    """On this skull the normal at the supramentale (its 5 mm take in the alveolar crest of a jaw held open)
+    points up into the mouth, at both inferior malar points it faces the mouth, at the right suborbital point up
+    into the orbit; the reference skull's directions, carried by the registration, are taken there and point out
+    of the face. With perfect depths along them 80.6 % of the true face lies within 2.5 mm (65.0 % along the
+    normals; the issue's goal is 75 %), with the normal-build table 56.1 % (53.1 %; goal 55 %), 0 folds."""
+    import dataclasses
+
+    planning_case.set_table_choice(TableChoice(sex="F"))
+    fit0 = planning_case.fit_choice
+    try:
+        result = steps.fit(planning_case)
+        replaced = {n.split(":")[0] for n in result.notes if "the reference's direction used" in n}
+        assert {"b", "im_L", "im_R", "or_R"} <= replaced, result.notes
+        frame = {k: np.asarray(v) for k, v in result.extra["head_frame"].items()}
+        for name in ("b", "im_L", "im_R", "or_R"):
+            assert np.asarray(result.depths[name]["normal"]) @ frame["anterior"] > 0.5, (name, result.depths[name])
+        steps.evaluate(planning_case)
+        assert planning_case.comparison.evaluation.metrics["truth_to_reconstruction"]["within_2_5mm_pct"] >= 55.0
+        planning_case.set_fit_choice(dataclasses.replace(fit0, depths_from_ct=True))
+        assert steps.fit(planning_case).folds["triangles"] == 0
+        steps.evaluate(planning_case)
+        assert planning_case.comparison.evaluation.metrics["truth_to_reconstruction"]["within_2_5mm_pct"] >= 75.0
+    finally:
+        planning_case.set_fit_choice(fit0)
+
+
 def test_the_evaluation_against_the_true_skin(planning_case):
     """The face region is built from this head's own landmarks (none estimated now that the front of the face is
     kept) and the reconstruction is compared with the skin the extraction found."""

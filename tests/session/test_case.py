@@ -267,3 +267,16 @@ def test_the_face_model_choice_and_its_fit_survive_the_case_folder(fitted, tmp_p
     finally:
         fitted.set_fit_choice(default)
         steps.fit(fitted)
+
+
+def test_a_case_read_back_fits_along_the_directions_it_was_saved_with(fitted, tmp_path):
+    """The reference skull's directions come from its registration, which a case folder does not keep: the
+    directions the fit had are saved and a fit on the case read back lays its depths along the very same ones."""
+    saved = fitted.reference_directions()
+    assert fitted.registration is not None and len(saved) >= 30
+    save_case(fitted, tmp_path / "case")
+    loaded = load_case(tmp_path / "case")
+    assert loaded.registration is None and loaded.reference_directions() == saved
+    again = steps.fit(loaded)
+    for name, row in fitted.reconstruction.depths.items():
+        np.testing.assert_allclose(again.depths[name]["normal"], row["normal"], atol=1e-5)
