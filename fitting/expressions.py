@@ -76,6 +76,8 @@ PUSH_RINGS = 20
 PUSH_DECAY = 0.95
 PUSH_DEPTH_MM = 2.0
 PUSH_ROUNDS = 3
+#: Motion that would drive skin deeper than PUSH_DEPTH_MM into the bone keeps this share a round, at most this often.
+HOLD_STEP, HOLD_ROUNDS = 0.5, 8
 #: Skin kept this far outside the bone in every expression (pushed out along the bone's normal where it is not).
 CLEARANCE_MM = 0.5
 #: The eyelids rest on the eyeballs: lid skin within half of LID_REACH_MM of a globe's front is set LID_MM off its
@@ -385,6 +387,7 @@ class Poser:
         up = template_vertices[:, 2] - (template_vertices[brows, 2].max() if brows.any() else np.inf)
         self.below_forehead = 0.5 * (1 + np.cos(np.pi * np.clip(up / FOREHEAD_RAMP_MM, 0.0, 1.0)))
         self.jaw = self._jaw() if hinge is not None and JAW_SHAPE in expressions.names else None
+        self._neutral_signed: np.ndarray | None = None  # the neutral head against the bone, once asked
 
     def _jaw(self) -> dict[str, Any]:
         x = self.head.vertices
@@ -427,12 +430,41 @@ class Poser:
                            "hinge_axis": self.hinge.axis.round(4).tolist()}  # fmt: skip
         elif weights.get(JAW_SHAPE):
             info["jaw"] = {"hinge": "none (no condyles): the template's own jaw motion, carried"}
-        posed = x + self.still[:, None] * moved
+        motion = self.still[:, None] * moved
+        held = None
+        if self.guard is not None and clear_bone:
+            motion, held = self._hold_back(x, motion, jaw_angle)
+        posed = x + motion
         if self.globes:
             posed, info["eyelids"] = rest_lids(posed, self.lids, self.globes, self.mean)
         if self.guard is not None and clear_bone:
             posed, info["bone"] = self._clear(posed, jaw_angle)
+            info["bone"]["held_back"] = held
         return Posed(posed, info)
+
+    def _hold_back(self, x: np.ndarray, motion: np.ndarray, jaw_angle: float) -> tuple[np.ndarray, dict[str, Any]]:
+        """The motion, held back where it would drive skin more than PUSH_DEPTH_MM (less the clearance, a margin
+        for the push) into the bone (a captured mouth corner driven through the teeth of a skull it was not
+        captured on): bone stops it there. Such vertices keep
+        HOLD_STEP of their motion, fading over the rings around them, and again, until none goes that deep (at most
+        HOLD_ROUNDS times); the shallower rest is pushed out by :meth:`_clear`. Where the neutral head itself lies
+        that deep the motion is not to blame and is left alone."""
+        if self._neutral_signed is None:
+            self._neutral_signed = self.guard.signed(x)[0]
+        keep = np.ones(len(x))
+        held = np.zeros(len(x), bool)
+        for _ in range(HOLD_ROUNDS):
+            s, _ = self.guard.signed(x + keep[:, None] * motion, jaw_angle)
+            deep = (s < CLEARANCE_MM - PUSH_DEPTH_MM) & (self._neutral_signed > -PUSH_DEPTH_MM) & ~self.neck
+            if not deep.any():
+                break
+            held |= deep
+            cut = np.where(deep, 1.0 - HOLD_STEP, 0.0)[:, None]
+            keep *= 1.0 - _spread(self.mean, cut, deep, PUSH_RINGS, PUSH_DECAY)[:, 0]
+        return keep[:, None] * motion, {"vertices": int(held.sum()), "least_share_kept": round(float(keep.min()), 3),
+                                        "rule": f"motion driving skin over {PUSH_DEPTH_MM - CLEARANCE_MM:g} mm "
+                                                f"into the bone is held back there (x {HOLD_STEP:g} a round, "
+                                                f"fading over {PUSH_RINGS} rings)"}  # fmt: skip
 
     def _clear(self, posed: np.ndarray, jaw_angle: float) -> tuple[np.ndarray, dict[str, Any]]:
         before = None
@@ -442,17 +474,18 @@ class Poser:
             s, n = self.guard.signed(posed, jaw_angle)
             close = (s < CLEARANCE_MM) & (s > -PUSH_DEPTH_MM) & ~self.neck
             if before is None:
-                before = self._inside(s)
+                before, s_start = self._inside(s), s
             if not close.any():
                 break
             pushed |= close
             push = np.zeros_like(posed)
             push[close] = (CLEARANCE_MM - s[close])[:, None] * n[close]
             posed = posed + _spread(self.mean, push, close, PUSH_RINGS, PUSH_DECAY) * ~self.neck[:, None]
-        # What the rounds left inside (a vertex its neighbours' spread pulls back in) goes out on its own.
+        # What the rounds left inside (a vertex its neighbours' spread pulls back in, if need be deeper than
+        # PUSH_DEPTH_MM) goes out on its own.
         for _ in range(PUSH_ROUNDS):
             s, n = self.guard.signed(posed, jaw_angle)
-            last = (s < 0.0) & (s > -PUSH_DEPTH_MM) & ~self.neck
+            last = (s < 0.0) & ((s > -PUSH_DEPTH_MM) | (s < s_start)) & ~self.neck
             if not last.any():
                 break
             pushed |= last

@@ -147,6 +147,33 @@ def test_depth_rays_look_out_of_the_face_where_the_skull_normal_does_not(plannin
         planning_case.set_fit_choice(fit0)
 
 
+def test_no_expression_drives_the_skin_into_this_skull(planning_case):
+    """Every preset on the automatic fit keeps the skin out of the bone. The captures' mouth corners, carried onto
+    a face whose lips a bite block holds forward, drove the upper lip's inner side up to 7 mm into the maxilla in
+    the smile and disgust (22 and 37 vertices); that motion is now held back where the bone stops it (measured:
+    43 and 41 vertices held back, none left inside), and both mouth corners still move (the smile: 17 mm)."""
+    from facerecon.fitting.expressions import PRESETS, jacobians, shipped_expressions
+    from facerecon.fitting.reconstruct import fitted_map
+    from facerecon.session.records import case_globes, case_hinge, head_poser
+
+    planning_case.set_table_choice(TableChoice(sex="F"))
+    result = steps.fit(planning_case)
+    warp, linear = fitted_map(result)
+    poser = head_poser(planning_case, result.mesh, jacobians(warp, linear, result.aligned_template.vertices,
+                                                             result.mesh.faces),
+                       case_hinge(planning_case), case_globes(planning_case))  # fmt: skip
+    assert poser.guard is not None
+    ex = shipped_expressions(len(result.mesh.vertices))
+    for name in PRESETS:
+        bone = poser.pose(ex.shape_weights(name)).info.get("bone")
+        assert bone is not None and bone["vertices_inside_bone"] == 0, (name, bone)
+    smile = poser.pose(ex.shape_weights("smile")).vertices
+    template_corners = [int(np.argmin(np.linalg.norm(result.mesh.vertices - result.skin_targets[n], axis=1)))
+                        for n in ("ch_L", "ch_R")]  # fmt: skip
+    moved = np.linalg.norm(smile[template_corners] - result.mesh.vertices[template_corners], axis=1)
+    assert (moved >= 3.0).all(), moved
+
+
 def test_the_evaluation_against_the_true_skin(planning_case):
     """The face region is built from this head's own landmarks (none estimated now that the front of the face is
     kept) and the reconstruction is compared with the skin the extraction found."""

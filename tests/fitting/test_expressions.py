@@ -220,9 +220,9 @@ def test_the_neck_and_the_back_of_the_head_stay_put(poser_parts, expressions, te
 
 def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, template):
     """With the skull (the mandible turned with the jaw), every preset's skin ends outside the bone; what was
-    pushed out is recorded. Intrusions deeper than PUSH_DEPTH_MM are left and reported (a capture's mouth corner
-    driven through the teeth: pushing it out along the bone turns the lips' triangles). On the sample there are
-    none: every preset ends with no vertex in the bone (measured; the smile kept 4 at 0.13 mm, pulled back in by
+    pushed out is recorded. Motion driving skin deeper than a push can mend is held back (a capture's mouth corner
+    driven through the teeth: pushing it out along the bone turns the lips' triangles; see the next test). On the
+    sample every preset ends with no vertex in the bone (measured; the smile kept 4 at 0.13 mm, pulled back in by
     their neighbours' spread, before what the rounds leave was pushed out on its own)."""
     poser = _poser(poser_parts, expressions, template)
     for name in PRESETS:
@@ -238,6 +238,26 @@ def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, templat
                                                                          - poser.head.vertices[vertex], axis=1))]
     s, _ = guard.signed(np.array([skull_g - 3.0 * n, skull_g + 5.0 * n]))
     assert s[0] < 0 < s[1], s
+
+
+def test_motion_the_bone_stops_is_held_back(poser_parts, expressions, template):
+    """A smile at three times its weight drives the upper lip's inner side deeper into the maxilla than a push can
+    mend (over PUSH_DEPTH_MM); that motion is held back where the bone stops it, so no vertex ends inside, while
+    the mouth corners still travel most of their way and the rest of the face is untouched by the holding."""
+    poser = _poser(poser_parts, expressions, template)
+    weights = {k: 3.0 * w for k, w in expressions.shape_weights("smile").items()}
+    free = poser.pose(weights, clear_bone=False).vertices
+    posed = poser.pose(weights)
+    bone = posed.info["bone"]
+    assert bone["held_back"]["vertices"] > 0 and bone["held_back"]["least_share_kept"] < 1.0, bone
+    assert bone["vertices_inside_bone"] == 0, bone
+    head = poser.head.vertices
+    for name in ("ch_L", "ch_R"):
+        corner = _nearest(template, name)
+        assert np.linalg.norm(posed.vertices[corner] - head[corner]) > 0.5 * np.linalg.norm(free[corner] - head[corner])
+    forehead = template.region_mask("forehead") if "forehead" in template.region_names.values() else \
+        template.mesh.vertices[:, 2] > template.landmarks["g"][2] + 20.0  # fmt: skip
+    assert np.abs(posed.vertices[forehead] - free[forehead]).max() < 0.01
 
 
 def test_the_lids_rest_on_the_eyeballs(fitted, template):
