@@ -76,7 +76,8 @@ PUSH_RINGS = 20
 PUSH_DECAY = 0.95
 PUSH_DEPTH_MM = 2.0
 PUSH_ROUNDS = 3
-#: Motion that would drive skin deeper than PUSH_DEPTH_MM into the bone keeps this share a round, at most this often.
+#: Motion that would drive skin deeper than PUSH_DEPTH_MM - CLEARANCE_MM into the bone keeps this share a round,
+#: at most this often (Poser._hold_back).
 HOLD_STEP, HOLD_ROUNDS = 0.5, 8
 #: Skin kept this far outside the bone in every expression (pushed out along the bone's normal where it is not).
 CLEARANCE_MM = 0.5
@@ -445,10 +446,10 @@ class Poser:
     def _hold_back(self, x: np.ndarray, motion: np.ndarray, jaw_angle: float) -> tuple[np.ndarray, dict[str, Any]]:
         """The motion, held back where it would drive skin more than PUSH_DEPTH_MM (less the clearance, a margin
         for the push) into the bone (a captured mouth corner driven through the teeth of a skull it was not
-        captured on): bone stops it there. Such vertices keep
-        HOLD_STEP of their motion, fading over the rings around them, and again, until none goes that deep (at most
-        HOLD_ROUNDS times); the shallower rest is pushed out by :meth:`_clear`. Where the neutral head itself lies
-        that deep the motion is not to blame and is left alone."""
+        captured on): bone stops it there. Such vertices keep HOLD_STEP of their motion, fading over the rings
+        around them, and again, until none goes that deep (at most HOLD_ROUNDS times); the shallower rest is pushed
+        out by :meth:`_clear` (whose `before_clearance` is then what the holding left). Where the neutral head
+        itself lies that deep the motion is not to blame and is left alone."""
         if self._neutral_signed is None:
             self._neutral_signed = self.guard.signed(x)[0]
         keep = np.ones(len(x))

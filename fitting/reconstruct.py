@@ -245,7 +245,8 @@ def depth_directions(ctx: SkullContext, options: ReconstructOptions, names: list
     more away from the skull's centre is taken, as above. On rt-head-chus082 the reference's wins at a supramentale
     whose 5 mm take in the alveolar crest above it (the normal pointed up through the lip into the mouth), at both
     inferior malar points (normals facing the mouth) and at a suborbital point (facing up into the orbit); on the
-    sample the skull's own normals win where the reference's coarser mesh turns (menton, spm2, sd).
+    sample the skull's own normals win where the reference's coarser mesh turns (menton, spm2), the reference's
+    at the supradentale (its normal 53° down).
     """
     normals = ctx.normals_at(points_lps, options.normal_radius_mm)
     points_lps = np.atleast_2d(np.asarray(points_lps, float))

@@ -268,19 +268,19 @@ def _entering_objects(hu: np.ndarray, body: np.ndarray, left_out: np.ndarray, be
         pad = np.ceil((ENTERING_MM + radius) / spacing).astype(int) + 2
         sl = tuple(slice(max(b.start - p, 0), min(b.stop + p, n_)) for b, p, n_ in zip(box, pad, hu.shape,
                                                                                        strict=True))  # fmt: skip
-        seeds, h, b = labels[sl] == i, hu[sl], out_body[sl]
-        material = (b & (h > dense_hu) & (h <= top) & (_edt(~seeds, spacing) <= ENTERING_MM)) | seeds
+        seeds, h, here = labels[sl] == i, hu[sl], out_body[sl]
+        material = (here & (h > dense_hu) & (h <= top) & (_edt(~seeds, spacing) <= ENTERING_MM)) | seeds
         mlabels, _ = ndi.label(material, structure=structure)
         ids = np.unique(mlabels[seeds])
-        inner = np.isin(mlabels, ids[ids > 0]) & b
+        inner = np.isin(mlabels, ids[ids > 0]) & here
         if not inner.any():
             continue
-        without = b & ~inner
+        without = here & ~inner
         cap = (_edt(_edt(~without, spacing) <= radius, spacing) > radius) & inner
         if out_body is body:
             out_body = body.copy()
         out_body[sl] = without | cap
-        centre = np.argwhere(labels[box] == i).mean(0) + [b.start for b in box]
+        centre = np.argwhere(labels[box] == i).mean(0) + [s.start for s in box]
         summary["objects"].append({"centre_kji": centre.round(1).tolist(),
                                    "outside_ml": round(float(piece.sum()) * vox, 2),
                                    "stands_out_mm": round(float(beyond[grown_box][piece].max()), 1),
