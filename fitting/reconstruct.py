@@ -250,12 +250,13 @@ def depth_directions(ctx: SkullContext, options: ReconstructOptions, names: list
     """
     normals = ctx.normals_at(points_lps, options.normal_radius_mm)
     points_lps = np.atleast_2d(np.asarray(points_lps, float))
+    radials = points_lps - ctx.centre
+    radials /= np.linalg.norm(radials, axis=1)[:, None]
     back = ctx.caster.first_hit(points_lps + normals, normals).distance < BONE_AGAIN_MM
     for k in np.flatnonzero(back):
         if names[k] in options.direction_overrides:
             continue
-        radial = points_lps[k] - ctx.centre
-        radial /= np.linalg.norm(radial)
+        radial = radials[k]
         ids = np.asarray(ctx.face_tree.query_ball_point(points_lps[k], options.normal_radius_mm), dtype=np.int64)
         outward = ctx.area_normals[ids][ctx.area_normals[ids] @ radial > 0].sum(0)
         n = outward / np.linalg.norm(outward) if np.any(outward) else radial
@@ -274,9 +275,7 @@ def depth_directions(ctx: SkullContext, options: ReconstructOptions, names: list
             continue
         ref = np.asarray(ref, float) / np.linalg.norm(ref)
         angle = float(np.degrees(np.arccos(np.clip(normals[k] @ ref, -1.0, 1.0))))
-        radial = points_lps[k] - ctx.centre
-        radial /= np.linalg.norm(radial)
-        if angle > REFERENCE_MAX_DEG and ref @ radial > normals[k] @ radial:
+        if angle > REFERENCE_MAX_DEG and ref @ radials[k] > normals[k] @ radials[k]:
             normals[k] = ref
             if notes is not None:
                 notes.append(f"{name}: the skull normal is {angle:.0f}° from the reference skull's direction there "

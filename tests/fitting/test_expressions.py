@@ -255,8 +255,7 @@ def test_motion_the_bone_stops_is_held_back(poser_parts, expressions, template):
     for name in ("ch_L", "ch_R"):
         corner = _nearest(template, name)
         assert np.linalg.norm(posed.vertices[corner] - head[corner]) > 0.5 * np.linalg.norm(free[corner] - head[corner])
-    forehead = template.region_mask("forehead") if "forehead" in template.region_names.values() else \
-        template.mesh.vertices[:, 2] > template.landmarks["g"][2] + 20.0  # fmt: skip
+    forehead = template.mesh.vertices[:, 2] > template.landmarks["g"][2] + 20.0  # 2 cm above glabella and up
     assert np.abs(posed.vertices[forehead] - free[forehead]).max() < 0.01
 
 
