@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, cKDTree
 
 from facerecon.volume.errors import FaceReconError
 from facerecon.volume.mesh import Mesh
@@ -38,6 +38,19 @@ BONE_AGAIN_MM = 10.0
 #: A skull normal this far from the reference skull's direction at the same landmark is not trusted: a table depth
 #: laid 45° off the direction it was measured in crosses the tissue layer on a path 1.4 times as long.
 REFERENCE_MAX_DEG = 45.0
+#: A skin target deeper than this inside the skull's convex hull is not on the skin: its depth ray ran into a cavity
+#: (the mouth, the neck). The deepest real ones on the development heads: the medial canthi (en, 6-8 mm) and the
+#: A point under the nose (7.6 mm, rt-head-chus082); the supra M2 of the sample's edentulous maxilla, its ray down
+#: into the mouth, 15 mm.
+HULL_INSIDE_MM = 10.0
+#: Landmarks whose skin partner is a feature of the face (the eye corners, the philtrum, the lip margins the hints
+#: place, the chin-lip fold), not merely where the depth ray leaves the skin: their template skin landmark stays
+#: their partner (measured on rt-head-chus082 with perfect depths: the A point's ray first leaves the warped
+#: template 13.5 mm from the philtrum, under the nose).
+FEATURE_PARTNERS = ("en", "ex", "a", "sd", "id", "b")
+#: Rounds of re-choosing the other landmarks' skin partners where their rays leave the warped template (measured:
+#: a third round changes the within-2.5 mm figures by < 0.3 points on both development heads).
+PARTNER_ROUNDS = 2
 
 
 class ReconstructionError(FaceReconError, ValueError):
@@ -65,6 +78,15 @@ class SkullContext:
         self.face_tree = cKDTree(skull.vertices[skull.faces].mean(1))
         self.area_normals = skull.face_normals(unit=False)
         self.centre = skull.vertices.mean(0) if len(skull.vertices) else np.zeros(3)
+        self._hull: tuple[np.ndarray, np.ndarray] | None = None
+
+    def inside_hull(self, points: np.ndarray) -> np.ndarray:
+        """Per point, how deep it lies inside the skull's convex hull (mm; negative outside)."""
+        if self._hull is None:
+            eq = ConvexHull(self.skull.vertices).equations  # rows (unit outward normal, offset): inside <= 0
+            self._hull = eq[:, :3], eq[:, 3]
+        normals, offsets = self._hull
+        return -(np.atleast_2d(points) @ normals.T + offsets).max(axis=1)
 
     def normals_at(self, points: np.ndarray, radius_mm: float) -> np.ndarray:
         return smoothed_normals(self.skull, points, radius_mm=radius_mm, tree=self.face_tree,
@@ -360,6 +382,16 @@ def reconstruct(
         if source.startswith("fallback"):
             notes.append(f"{i}: {source}")
     q = s + d[:, None] * normals
+    inside = ctx.inside_hull(q)
+    for k in np.flatnonzero(inside > HULL_INSIDE_MM):
+        notes.append(f"{ids[k]}: its skin target lies {inside[k]:.0f} mm inside the skull's convex hull (more than "
+                     f"{HULL_INSIDE_MM:g} mm): its depth ray runs into a cavity, not to the skin; not used")
+        del depths[ids[k]]
+    keep = inside <= HULL_INSIDE_MM
+    if keep.sum() < 4:
+        raise ReconstructionError(f"only {int(keep.sum())} skull landmarks have a skin target outside the skull; "
+                                  "at least 4 are needed")  # fmt: skip
+    ids, s, normals, d, q = [i for i, k in zip(ids, keep, strict=True) if k], s[keep], normals[keep], d[keep], q[keep]
     timings["targets"] = time.perf_counter() - t0
 
     # Template skin landmarks, similarity-aligned to the targets (with the face prior: the template morphed by
@@ -408,6 +440,8 @@ def reconstruct(
     p, p_skin_only = sim(p), sim(p_skin_only)
     warp = ThinPlateWarp(p, q, names=ids)
     skin = Mesh(warp(base.vertices), base.faces)
+    movable = np.array([catalogue[i].base not in FEATURE_PARTNERS for i in ids])
+    p, warp, skin, slid = partners_on_rays(base, skin, warp, ids, movable, s, normals, p, q)
     timings["warp_landmarks"] = time.perf_counter() - t
     stages = [{"stage": "landmarks", "pairs": len(ids),
                **skin_skull_check(ctx, skin, clearance_mm=options.clearance_mm, region=template.region,
@@ -415,7 +449,7 @@ def reconstruct(
 
     # Automatic extra landmarks (paper §4.2).
     t = time.perf_counter()
-    extra_info: dict[str, Any] = {"count": 0, "points": []}
+    extra_info: dict[str, Any] = {"count": 0, "points": [], "skin_partners": slid}
     rays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     first_skin = skin
     src, dst, pair_names = p, q, list(ids)
@@ -471,6 +505,37 @@ def reconstruct(
     return Reconstruction(skin, landmarks.subset(ids), skin_targets, depths, extra_info, hint_report, stages, notes,
                           {k: round(v, 4) for k, v in timings.items()}, list(pair_names), src, dst, base, rays,
                           first_skin, hint_base, folds, face_info)  # fmt: skip
+
+
+def partners_on_rays(base: Mesh, skin: Mesh, warp: ThinPlateWarp, ids: list[str], movable: np.ndarray,
+                      s: np.ndarray, normals: np.ndarray, p: np.ndarray,
+                      q: np.ndarray) -> tuple[np.ndarray, ThinPlateWarp, Mesh, dict[str, Any]]:  # fmt: skip
+    """Each landmark's template skin partner re-chosen as the point where its depth ray first leaves the warped
+    template (as the extra landmarks' are, paper §4.2), PARTNER_ROUNDS times; the others (`movable` False: the
+    FEATURE_PARTNERS) keep the template's landmark.
+
+    A tissue depth says how far out along its ray the skin is. Where deep targets on splayed rays cross (the obese
+    sample's cheeks and jaw) the warp carries the template's landmarks past each other and lays a fold of skin
+    over the ray; the fold search then lets those pairs go, by 15-75 mm with perfect depths there. The template
+    point the ray first leaves through, outside the fold, sent to the target instead undoes it. Without a fold the
+    ray leaves the skin at the landmark itself and nothing changes. Measured (with the sample's supra M2 targets
+    left out as well, HULL_INSIDE_MM): the sample, obese table, 241 folded triangles before the search -> 0 and
+    12 pairs let go -> 0; with perfect depths 382 -> 10 and 16 -> 2; rt-head-chus082 with perfect depths keeps
+    its left gonion (let go by 43 mm before)."""
+    start = p.copy()
+    for _ in range(PARTNER_ROUNDS):
+        found, ok = skin_partners(skin, base, s, normals, q)
+        ok &= movable
+        if not ok.any():
+            break
+        p = np.where(ok[:, None], found, p)
+        warp = ThinPlateWarp(p, q, names=ids)
+        skin = Mesh(warp(base.vertices), base.faces)
+    moved = np.linalg.norm(p - start, axis=1)
+    return p, warp, skin, {
+        "rule": "the skin point where the landmark's depth ray leaves the warped template (paper §4.2), "
+                f"{PARTNER_ROUNDS} rounds; {', '.join(FEATURE_PARTNERS)} keep the template's landmark",
+        "moved_mm": {i: round(float(m), 2) for i, m in zip(ids, moved, strict=True) if m >= 0.01}}  # fmt: skip
 
 
 def fitted_map(result: Reconstruction) -> tuple[ThinPlateWarp, np.ndarray]:

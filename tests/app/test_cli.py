@@ -217,13 +217,16 @@ def test_demo_runs_from_the_installed_package(tmp_path):
     # point): 24.36 %, 49.74 %, 6.76 mm, 22.19 %; the record's own figure 21.4 % (21.1). Since a skull normal more
     # than 45° from the reference skull's direction gives way to it when that points further out (here only at
     # sd, whose normal pointed 53° down; the normal table's thinner face there): 24.10 %, 48.83 %, 6.83 mm,
-    # 21.87 %, the record's 20.9 % (with the obese table, the right one for this cadaver, 45.9 -> 46.7 %).
+    # 21.87 %, the record's 20.9 % (with the obese table, the right one for this cadaver, 45.9 -> 46.7 %). Since
+    # each landmark's skin partner is where its depth ray first leaves the warped template (features apart), which
+    # undoes the folds deep crossing targets lay over the rays: 24.43 %, 48.96 %, 6.79 mm, 22.19 %, the record's
+    # 21.3 % (no supra M2 target lies inside the skull's hull here: none left out).
     m = json.loads((tmp_path / "demo" / "reconstruct" / "metrics.json").read_text())
-    assert m["within_2_5mm_pct"] == pytest.approx(24.10, abs=0.3)
-    assert m["within_5mm_pct"] == pytest.approx(48.83, abs=0.3)
-    assert m["mean_abs_mm"] == pytest.approx(6.83, abs=0.05)
-    assert m["truth_to_reconstruction"]["within_2_5mm_pct"] == pytest.approx(21.87, abs=0.3)
-    assert recon["versus_true_skin"]["within_2_5mm_pct"] == pytest.approx(20.9, abs=0.3)
+    assert m["within_2_5mm_pct"] == pytest.approx(24.43, abs=0.3)
+    assert m["within_5mm_pct"] == pytest.approx(48.96, abs=0.3)
+    assert m["mean_abs_mm"] == pytest.approx(6.79, abs=0.05)
+    assert m["truth_to_reconstruction"]["within_2_5mm_pct"] == pytest.approx(22.19, abs=0.3)
+    assert recon["versus_true_skin"]["within_2_5mm_pct"] == pytest.approx(21.3, abs=0.3)
 
 
 def test_preview_records_its_provenance(tmp_path, phantom_mha):

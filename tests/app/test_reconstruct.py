@@ -10,9 +10,18 @@ import numpy as np
 import pytest
 
 from facerecon.cli import main
+from facerecon.fitting.geometry import ClosestPoint
 from facerecon.fitting.hints import load_guides
 from facerecon.fitting.landmarks import read_markups
-from facerecon.fitting.reconstruct import ReconstructionError, ReconstructOptions, SkullContext, reconstruct, rewarp
+from facerecon.fitting.reconstruct import (
+    HULL_INSIDE_MM,
+    ReconstructionError,
+    ReconstructOptions,
+    SkullContext,
+    fitted_map,
+    reconstruct,
+    rewarp,
+)
 from facerecon.fitting.tables import load_table
 from facerecon.fitting.template import load_template
 from facerecon.resources import resource_path
@@ -169,16 +178,36 @@ def test_markups_outputs_validate(cli_run, shared_data):
 
 
 def test_reconstruction_lies_on_the_targets(sample_fit):
+    """Every pair the fit did not let go against a fold is met: its template point is carried onto its target
+    (the warp interpolates) and the skin passes there, within 1 mm: the carried template point may sit inside a
+    triangle, which stays flat between its carried corners where the warp bends across it (0.9 mm at most here,
+    at the crown's arc)."""
     f = sample_fit
     result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"], ReconstructOptions(), f["guides"])
-    # The warp interpolates: each template skin landmark lands exactly on its target.
-    warped = result.mesh
-    for name, target in zip(result.pair_names, result.pairs_target, strict=True):
-        if name.startswith("x_"):
-            continue
-        idx = result.pair_names.index(name)
-        assert np.linalg.norm(target - result.pairs_target[idx]) < 1e-9
-    assert warped.vertices.shape == f["template"].mesh.vertices.shape
+    let_go = set(result.folds.get("approximated", []))
+    kept = [k for k, n in enumerate(result.pair_names) if n not in let_go]
+    assert len(kept) > 60  # named landmarks, extra landmarks and hinted skin landmarks
+    warp, _ = fitted_map(result)
+    np.testing.assert_allclose(warp(result.pairs_source[kept]), result.pairs_target[kept], atol=1e-6)
+    gap = ClosestPoint(result.mesh).query(result.pairs_target[kept])[0]
+    worst = np.argsort(-gap)[:6]
+    assert gap.max() < 1.0, {result.pair_names[kept[k]]: round(float(gap[k]), 2) for k in worst}
+    assert result.mesh.vertices.shape == f["template"].mesh.vertices.shape
+
+
+def test_a_target_the_depth_ray_puts_deep_inside_the_skull_is_not_used(sample_fit):
+    """The A point's depth ray turned straight back into the head puts its target in the nasal cavity, more than
+    HULL_INSIDE_MM inside the skull's convex hull: no skin lies there, the landmark is left out and the notes say
+    why; the rest of the fit goes on."""
+    f = sample_fit
+    back = (0.0, 1.0, 0.0)  # LPS +y: posterior
+    result = reconstruct(f["ctx"], f["landmarks"], f["template"], f["table"],
+                         ReconstructOptions(direction_overrides={"a": back}), None)  # fmt: skip
+    depth = f["table"].depth("a", sex="F", build="normal")[0]
+    assert f["ctx"].inside_hull(f["landmarks"]["a"] + depth * np.array(back))[0] > HULL_INSIDE_MM
+    assert "a" not in result.pair_names and "a" not in result.depths and "a" not in result.skull_landmarks
+    assert any(n.startswith("a: its skin target lies") and "not used" in n for n in result.notes)
+    assert {"g", "pog", "sd"} <= set(result.pair_names)
 
 
 @pytest.mark.parametrize("face_model", ["none", "ict"])
@@ -299,7 +328,8 @@ def test_the_uncertainty_map_matches_a_monte_carlo_run_of_the_same_fit(sample_fi
     table, opt = load_table("ttable2023"), ReconstructOptions()
     r = reconstruct(f["ctx"], f["landmarks"], f["template"], table, opt, f["guides"])
     sd, info = depth_uncertainty(r, table, opt, f["guides"])
-    assert info["available"] and info["landmarks"] == 38 and sd.shape == (len(r.mesh.vertices),)
+    # Every landmark the fit uses: the 38 less the two supra M2, whose rays run down into the edentulous mouth.
+    assert info["available"] and info["landmarks"] == len(r.depths) == 36 and sd.shape == (len(r.mesh.vertices),)
     hb = r.hint_base
     base = _rewarp(r, hb, f["guides"], opt)[4]
     normals = base.vertex_normals()
@@ -329,7 +359,7 @@ def test_the_uncertainty_map_matches_a_monte_carlo_run_of_the_same_fit(sample_fi
     assert written.shape == sd.shape and written.max() > 2.0  # the gonion's SD is 6 mm
     assert main(["evaluate", str(out)]) == 0  # the report draws it
     assert "Uncertainty from the tissue-depth table" in (out / "report.html").read_text()
-    assert "From the table&#x27;s depth SDs at 38 landmarks" in (out / "report.html").read_text()
+    assert "From the table&#x27;s depth SDs at 36 landmarks" in (out / "report.html").read_text()
 
 
 def test_moving_one_landmark_rewarps(sample_fit):
@@ -361,7 +391,10 @@ def test_without_landmarks_runs_automatically(tmp_path, capsys):
     record = json.loads((out / "reconstruction.json").read_text())
     source = record["landmarks_file"]
     assert source["automatic"] is True and source["atlas"]["version"].startswith("skull-template")
-    assert set(source["confidence"]) == set(record["skull_landmarks"]) and source["undefined"] == []
+    # Every landmark was placed and has a confidence; the fit used all but those its notes say it did not use.
+    unused = set(source["confidence"]) - set(record["skull_landmarks"])
+    assert set(record["skull_landmarks"]) <= set(source["confidence"]) and source["undefined"] == []
+    assert all(any(n.startswith(f"{u}: ") and "not used" in n for n in record["notes"]) for u in unused), unused
     assert all(0.0 <= c <= 1.0 for c in source["confidence"].values())
     # The automatic guides were measured and used by the hints.
     assert record["guides_file"]["automatic"] is True and "nasal_aperture_L" in record["guides_file"]["points"]

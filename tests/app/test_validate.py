@@ -48,12 +48,15 @@ def test_processes_one_row_per_case_and_failures_kept(cases, tmp_path, capsys):
     # headline by 0.02 point); a regression of one point fails.
     assert rows["caseA"]["status"] == "ok" and rows["caseA"]["landmarks"] == "file"
     # Since the nose tip's default is Rynn et al.'s rule: 23.77 %, 7.309 mm (22.99 %, 7.377 mm with Krogman's).
-    assert float(rows["caseA"]["within_2_5mm_pct"]) == pytest.approx(23.77, abs=0.3)
-    assert float(rows["caseA"]["mean_abs_mm"]) == pytest.approx(7.309, abs=0.05)
+    # Since the skin partners are where the depth rays first leave the warped template and the supra M2 targets
+    # that lie in the mouth are left out: 24.75 %, 7.006 mm.
+    assert float(rows["caseA"]["within_2_5mm_pct"]) == pytest.approx(24.75, abs=0.3)
+    assert float(rows["caseA"]["mean_abs_mm"]) == pytest.approx(7.006, abs=0.05)
     # The same CT without a landmark file: the full automatic pipeline, its landmark caveats in the row.
     assert rows["caseB"]["status"] == "ok" and rows["caseB"]["landmarks"] == "automatic"
-    assert float(rows["caseB"]["within_2_5mm_pct"]) == pytest.approx(23.07, abs=0.3)  # Krogman's: 22.71
-    assert float(rows["caseB"]["mean_abs_mm"]) == pytest.approx(7.298, abs=0.05)  # Krogman's: 7.346
+    # Before the skin partners on the rays 23.07 %, 7.298 mm (Krogman's nose tip: 22.71 %, 7.346 mm).
+    assert float(rows["caseB"]["within_2_5mm_pct"]) == pytest.approx(23.90, abs=0.3)
+    assert float(rows["caseB"]["mean_abs_mm"]) == pytest.approx(7.024, abs=0.05)
     assert rows["caseB"]["undefined_landmarks"] == ""
     assert rows["caseC"]["status"] == "error" and "caseC.mha" in rows["caseC"]["error"]
     summary = json.loads((out / "summary.json").read_text())
@@ -97,8 +100,9 @@ def test_perfect_depths_over_many_cases_give_both_fits_per_row(cases, tmp_path, 
     with (out / "cases.csv").open() as fh:
         row = next(csv.DictReader(fh))
     assert row["status"] == "ok", row["error"]
-    # The table's side is caseA's ordinary row above (22.99 %); perfect depths measured 61.4 %.
-    assert float(row["table_within_2_5mm_pct"]) == pytest.approx(23.77, abs=0.3)
+    # The table's side is caseA's ordinary row above; perfect depths measured 79.9 % (61.4 % before the skin
+    # partners on the rays).
+    assert float(row["table_within_2_5mm_pct"]) == pytest.approx(24.75, abs=0.3)
     assert float(row["within_2_5mm_pct"]) > float(row["table_within_2_5mm_pct"]) + 20
     summary = json.loads((out / "summary.json").read_text())
     assert summary["validation_only"].startswith("VALIDATION ONLY") and summary["parameters"]["depths_from_ct"]

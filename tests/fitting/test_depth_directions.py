@@ -59,3 +59,11 @@ def test_a_reference_direction_must_be_a_vector():
 
     with pytest.raises(ReconstructionError, match="reference_directions"):
         check_options(ReconstructOptions(reference_directions={"g": (0.0, 0.0, 0.0)}))
+
+
+def test_depth_inside_the_skull_s_convex_hull(bar):
+    """The bar is its own hull: a point's depth inside is its distance to the nearest face, outside it is negative
+    (the surface lies on the 0.5 level, half a voxel out from the filled voxels: 19.5 mm from the centre to the +y
+    and +z faces, 20.5 mm to the -y and -z ones)."""
+    depth = bar.inside_hull(np.array([[0.0, 0.0, 0.0], [90.0, 10.0, 0.0], [0.0, 25.0, 0.0]]))
+    np.testing.assert_allclose(depth, [19.5, 9.5, -5.5], atol=0.05)
