@@ -8,8 +8,16 @@ mm too deep). The opening's centre is the mean of the four margin landmarks (sci
 laterally); "in front" and "above" are the head frame's anterior and superior axes. The globe is a sphere of
 EYE_RADIUS_MM whose front point is the corneal apex, its iris and pupil painted as vertex colours.
 
+The eye's opening between the lids is wider than the globe seen from the front (a palpebral fissure of ~30 mm
+over a 24 mm globe: Farkas 1994): at the inner corner the caruncle and the conjunctiva's fold fill the gap, and
+at both corners the lids turn back into the socket. The template's lids end at an open edge there, so each eye
+gets a socket (:func:`with_sockets`): a sheet from the lid's edge in to a ring just inside the globe, closed at
+the globe's centre, the caruncle's pink at the inner corner and the conjunctiva's near-white elsewhere: where
+the globe lies in front it is hidden, at the corners it is what one sees instead of the inside of the head.
+
 References
 ----------
+Farkas LG (1994). Anthropometry of the Head and Face, 2nd ed. Raven Press (palpebral fissure en-ex ~30 mm).
 Stephan CN (2002). Facial approximation: globe projection guideline falsified by exophthalmometry literature.
 J Forensic Sci 47(4):730-735. https://doi.org/10.1520/JFS15457J
 Stephan CN, Huang AJR, Davidson PL (2009). Further evidence on the anatomical placement of the human eyeball for
@@ -28,7 +36,7 @@ from facerecon.volume.mesh import Mesh
 
 from .landmarks import LandmarkSet
 
-__all__ = ["DEFAULT_IRIS", "Eye", "eye_mesh", "place_eyes"]
+__all__ = ["DEFAULT_IRIS", "Eye", "eye_mesh", "lid_edges", "place_eyes", "socket", "with_sockets"]
 
 EYE_RADIUS_MM = 12.0  # half an adult globe's axial length (~24 mm)
 PROJECTION_MM = 16.0  # corneal apex in front of the lateral orbital rim
@@ -36,6 +44,12 @@ SUPERIOR_MM, LATERAL_MM = 1.4, 2.3  # the globe's centre from the orbital openin
 IRIS_RADIUS_MM, PUPIL_RADIUS_MM = 6.0, 2.0
 DEFAULT_IRIS = (30.0, 0.55, 0.35)  # brown, HSV
 SCLERA_RGB = (0.93, 0.92, 0.88)
+#: The socket's sheet: the conjunctiva's near-white over the globe's sides, the caruncle's pink within
+#: CARUNCLE_MM of the inner corner (fading), each darker by SOCKET_SHADE where it turns in behind the globe; its
+#: inner ring SOCKET_INSIDE_MM inside the globe, so that no seam shows where the globe covers it.
+CONJUNCTIVA_RGB, CARUNCLE_RGB = (0.90, 0.84, 0.80), (0.85, 0.55, 0.52)
+CARUNCLE_MM, SOCKET_SHADE = 5.0, 0.7
+SOCKET_INSIDE_MM = 0.5
 
 
 @dataclass
@@ -98,3 +112,70 @@ def eye_mesh(centre: np.ndarray, forward: np.ndarray, up: np.ndarray, iris_hsv: 
     rgb[front & (off_axis < IRIS_RADIUS_MM)] = colorsys.hsv_to_rgb(iris_hsv[0] / 360.0, iris_hsv[1], iris_hsv[2])
     rgb[front & (off_axis < PUPIL_RADIUS_MM)] = (0.03, 0.03, 0.03)
     return mesh, np.round(rgb * 255).astype(np.uint8)
+
+
+def lid_edges(faces: np.ndarray, lids: np.ndarray) -> list[np.ndarray]:
+    """The open edges of a head mesh that run through its eyelids (`lids`: per vertex), each as an ordered loop
+    of vertex ids: the template's eye openings."""
+    edges = np.sort(np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    following: dict[int, list[int]] = {}
+    for a, b in unique[count == 1]:
+        following.setdefault(int(a), []).append(int(b))
+        following.setdefault(int(b), []).append(int(a))
+    loops, seen = [], set()
+    for start in following:
+        if start in seen:
+            continue
+        loop, prev, here = [start], -1, start
+        seen.add(start)
+        while True:
+            ahead = [v for v in following[here] if v != prev]
+            if not ahead or ahead[0] == start or ahead[0] in seen:
+                break
+            prev, here = here, ahead[0]
+            loop.append(here)
+            seen.add(here)
+        if len(loop) >= 3 and lids[loop].mean() > 0.5:
+            loops.append(np.array(loop, np.int64))
+    return loops
+
+
+def socket(eye: Eye, edge: np.ndarray, medial: np.ndarray) -> tuple[Mesh, np.ndarray]:
+    """The socket behind one eye opening (`edge`: (K, 3) the lid edge's points in order; `medial`: the unit
+    direction towards the midline): a strip from the edge to the same points pulled radially to SOCKET_INSIDE_MM
+    inside the globe, and a fan closing it at the globe's centre; per-vertex colours (see CONJUNCTIVA_RGB)."""
+    radius = float(np.linalg.norm(eye.mesh.vertices[0] - eye.centre))
+    out = edge - eye.centre
+    inner = eye.centre + (radius - SOCKET_INSIDE_MM) * out / np.linalg.norm(out, axis=1)[:, None]
+    k = len(edge)
+    verts = np.vstack([edge, inner, eye.centre[None]])
+    i, j = np.arange(k), (np.arange(k) + 1) % k
+    faces = np.vstack([np.column_stack([i, j, k + i]), np.column_stack([j, k + j, k + i]),
+                       np.column_stack([k + i, k + j, np.full(k, 2 * k)])])  # fmt: skip
+    gaze = (eye.apex - eye.centre) / np.linalg.norm(eye.apex - eye.centre)
+    mesh = Mesh(verts, faces)
+    if np.sum(mesh.face_normals()[: 2 * k] @ gaze) < 0:  # face the viewer, as the globe's outside does
+        mesh = Mesh(verts, faces[:, ::-1].copy())
+    towards = edge @ medial
+    w = np.clip(1.0 - (towards.max() - towards) / CARUNCLE_MM, 0.0, 1.0)[:, None]
+    rim = (1.0 - w) * np.array(CONJUNCTIVA_RGB) + w * np.array(CARUNCLE_RGB)
+    rgb = np.vstack([rim, SOCKET_SHADE * rim, [SOCKET_SHADE * np.array(CONJUNCTIVA_RGB)]])
+    return mesh, np.round(rgb * 255).astype(np.uint8)
+
+
+def with_sockets(eyes: list[Eye], vertices: np.ndarray, edges: list[np.ndarray], left: np.ndarray) -> list[Eye]:
+    """`eyes` each with the socket (:func:`socket`) of the lid edge nearest it on the head `vertices` (template
+    order; `edges` from :func:`lid_edges`; `left`: the head's left, unit), joined to its globe's mesh after the
+    globe's vertices."""
+    done = []
+    for eye in eyes:
+        if not edges:
+            done.append(eye)
+            continue
+        edge = min(edges, key=lambda e: float(np.linalg.norm(vertices[e].mean(0) - eye.centre)))
+        mesh, rgb = socket(eye, vertices[edge], -left if eye.side == "L" else left)
+        n = len(eye.mesh.vertices)
+        joined = Mesh(np.vstack([eye.mesh.vertices, mesh.vertices]), np.vstack([eye.mesh.faces, mesh.faces + n]))
+        done.append(Eye(eye.side, eye.centre, eye.apex, joined, np.vstack([eye.colours, rgb])))
+    return done

@@ -9,13 +9,15 @@ Usage::
     python scripts/render_expressions.py /tmp/recon docs/expressions/presets_sample.png
 
 The presets are posed by `facerecon pose` itself (the folder's own fit, the jaw about the skull's hinge, the skin
-kept out of the bone; ``reconstruction_NAME.ply`` written into the folder); the texture and the eyes are the
-folder's (``reconstruction_texture.png``, ``eyes.ply``). The eyes stay as they are.
+kept out of the bone; ``reconstruction_NAME.ply`` written into the folder); the texture and the eyes' colours are
+the folder's (``reconstruction_texture.png``, ``eyes.ply``), the eyes' sockets follow each preset's lids as the
+glb's morph targets do.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -24,6 +26,8 @@ from PIL import Image
 
 from facerecon.fitting.colour import texture_uv
 from facerecon.fitting.expressions import PRESETS, shipped_expressions
+from facerecon.fitting.eyes import lid_edges, place_eyes, with_sockets
+from facerecon.fitting.landmarks import read_markups
 from facerecon.fitting.template import load_template
 from facerecon.jobs import pose
 from facerecon.render import add_meshes, centre_radius, head_meshes, panels, set_view, write_png
@@ -42,11 +46,20 @@ def main(argv: list[str] | None = None) -> int:
     template = load_template()
     image = np.asarray(Image.open(args.folder / "reconstruction_texture.png").convert("RGB"))
     eyes_ply = args.folder / "eyes.ply"
-    eyes = [(read_ply(eyes_ply), read_ply_colours(eyes_ply))] if eyes_ply.is_file() else []
+    frame = {k: np.asarray(v, float) for k, v in record["extra_landmarks"]["head_frame"].items()}
+    bare, _ = place_eyes(read_markups(args.folder / "skull_landmarks.mrk.json"), frame["left"], frame["anterior"],
+                         frame["superior"])  # fmt: skip
+    if eyes_ply.is_file():  # the folder's iris colour: eyes.ply starts with a globe, laid out as every globe
+        globe = read_ply_colours(eyes_ply)[: len(bare[0].colours)] if bare else None
+        bare = [dataclasses.replace(eye, colours=globe) for eye in bare]
+    else:
+        bare = []
+    edges = lid_edges(template.mesh.faces, template.region_mask("eyelids"))
     centre, radius = centre_radius(head)
     with panels((2, len(PRESETS)), (220 * len(PRESETS), 470)) as pl:
         for k, name in enumerate(PRESETS):
             posed = read_ply(args.folder / made[name]["file"])
+            eyes = [(e.mesh, e.colours) for e in with_sockets(bare, posed.vertices, edges, frame["left"])]
             meshes = head_meshes(posed, (texture_uv(template), template.face_uv, image), eyes)
             for row, view in enumerate(("front", "oblique")):
                 pl.subplot(row, k)

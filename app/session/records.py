@@ -31,7 +31,7 @@ from facerecon.fitting.expressions import (
     jacobians,
     shipped_expressions,
 )
-from facerecon.fitting.eyes import EYE_RADIUS_MM, Eye, place_eyes
+from facerecon.fitting.eyes import EYE_RADIUS_MM, Eye, lid_edges, place_eyes, with_sockets
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
 from facerecon.fitting.reconstruct import depth_uncertainty, fitted_map
 from facerecon.fitting.skull_atlas import load_atlas
@@ -490,6 +490,7 @@ class Look:
     image: np.ndarray  # (H, W, 3) uint8, for texture_uv
     eyes: list[Eye]
     eye_notes: list[str]
+    left: np.ndarray  # the head's left (unit, LPS): which way the eyes' inner corners lie
 
 
 def head_look(case: Case, colours: Colours | None = None) -> Look:
@@ -499,7 +500,14 @@ def head_look(case: Case, colours: Colours | None = None) -> Look:
     frame = {k: np.asarray(v, float) for k, v in result.extra["head_frame"].items()}
     eyes, notes = place_eyes(result.skull_landmarks, frame["left"], frame["anterior"], frame["superior"],
                              colours.iris)  # fmt: skip
-    return Look(colours, texture(case.template, colours), eyes, notes)
+    return Look(colours, texture(case.template, colours), eyes, notes, frame["left"])
+
+
+def eye_sockets(template, look: Look, vertices: np.ndarray, eyes: list[Eye] | None = None) -> list[Eye]:
+    """The eyes of `look` (or `eyes`) with the sockets behind the lid edges of the head as `vertices` (template
+    order) has it (:func:`.eyes.with_sockets`)."""
+    edges = lid_edges(template.mesh.faces, template.region_mask("eyelids"))
+    return with_sockets(look.eyes if eyes is None else eyes, vertices, edges, look.left)
 
 
 def write_textured(poser: Poser, template, look: Look, out: Path, comments: list[str]) -> dict[str, str]:
@@ -519,7 +527,12 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
     # The viewers' head is the presented one: neutral, posed as the expressions are (the lids on the eyes, the skin
     # out of the bone), the presets' morph targets relative to it.
     shown = poser.pose({}).vertices
-    targets = {n: poser.pose(ex.shape_weights(n)).vertices - shown for n in PRESETS if n != "neutral"}
+    posed = {n: poser.pose(ex.shape_weights(n)).vertices for n in PRESETS if n != "neutral"}
+    targets = {n: v - shown for n, v in posed.items()}
+    # The sockets follow the lids: the eyes' morph targets move them with each preset's lid edges.
+    eyes = eye_sockets(template, look, shown)
+    eye_targets = [{n: eye_sockets(template, look, v, [bare])[0].mesh.vertices - e.mesh.vertices
+                    for n, v in posed.items()} for bare, e in zip(look.eyes, eyes, strict=True)]  # fmt: skip
     files: dict[str, str] = {}
     if eyes:
         offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
@@ -527,9 +540,11 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
                     np.vstack([e.mesh.faces + offsets[k] for k, e in enumerate(eyes)]))  # fmt: skip
         write_ply(both, out / "eyes.ply", comments=[*comments, "eyeballs: Stephan et al. 2009 placement, 16 mm "
                                                      "projection"], vertex_colors=np.vstack([e.colours for e in eyes]))
-        files["eyes.ply"] = ("the eyeballs in this skull's orbits (" + ", ".join(e.side for e in eyes) + "), LPS mm, "
-                             "vertex colours" + "".join(f"; {n}" for n in notes))  # fmt: skip
-    gl_eyes = [GltfMesh(f"eye_{e.side}", e.mesh, colour=(1.0, 1.0, 1.0), vertex_colours=e.colours) for e in eyes]
+        files["eyes.ply"] = ("the eyeballs in this skull's orbits (" + ", ".join(e.side for e in eyes) + ") with "
+                             "the sockets behind the neutral head's lids, LPS mm, vertex colours"
+                             + "".join(f"; {n}" for n in notes))  # fmt: skip
+    gl_eyes = [GltfMesh(f"eye_{e.side}", e.mesh, colour=(1.0, 1.0, 1.0), vertex_colours=e.colours, targets=t)
+               for e, t in zip(eyes, eye_targets, strict=True)]  # fmt: skip
     skin = GltfMesh("skin", Mesh(shown, mesh.faces), texture_uv(template), template.face_uv, png.getvalue(),
                     targets=targets)
     write_glb(out / "reconstruction.glb", [skin, *gl_eyes],

@@ -139,8 +139,8 @@ def test_expressions_are_written_beside_the_head_and_pose_makes_them_again(cli_r
 
 def test_the_textured_head_opens_in_other_readers(cli_run):
     """reconstruction.glb (glTF 2.0 binary) loads in trimesh with three meshes — the textured skin with the
-    expression presets as named morph targets, and the eyes —; the OBJ names its material, which names the
-    texture PNG."""
+    expression presets as named morph targets, and the eyes with their sockets, which follow the same targets —;
+    the OBJ names its material, which names the texture PNG."""
     import pygltflib
     import trimesh
 
@@ -158,6 +158,11 @@ def test_the_textured_head_opens_in_other_readers(cli_run):
     mesh = gl.meshes[0]
     assert mesh.extras["targetNames"] == ["smile", "worried", "sad", "surprise", "anger", "disgust"]
     assert len(mesh.primitives[0].targets) == 6 and mesh.weights == [0.0] * 6
+    # The eyes carry the same targets: their sockets follow the lids' edges (surprise opens them by mm).
+    for eye in gl.meshes[1:]:
+        assert eye.extras["targetNames"] == mesh.extras["targetNames"]
+        surprise = gl.accessors[eye.primitives[0].targets[3]["POSITION"]]
+        assert max(abs(x) for x in surprise.min + surprise.max) > 1e-3  # metres
     assert gl.asset.extras["colours_hsv"]["skin"] == [24.0, 0.38, 0.78]
     obj = (out / "reconstruction.obj").read_text().splitlines()
     assert "mtllib reconstruction.mtl" in obj[:10] and "usemtl skin" in obj[:10]

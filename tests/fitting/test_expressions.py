@@ -283,3 +283,66 @@ def test_the_lids_rest_on_the_eyeballs(fitted, template):
     assert after.min() > 0.0  # no skin inside the eyeball (the skin following the lids may come nearer than LID_MM)
     scalp = template.region_mask("scalp")
     assert np.array_equal(out[scalp], head.vertices[scalp])
+
+
+def test_the_eye_openings_show_the_eye_and_its_socket_not_the_inside_of_the_head(fitted, template):
+    """Looking straight at each eye of the sample's fitted head (its lids resting on the eyes placed in its
+    orbits; rays 0.5 mm apart through the opening between the lids): without the sockets 7.6 % (left) and 7.2 %
+    (right) of them see the inside of the head at the corners, where the opening is wider than the globe; with
+    them 0.5 % and none, and those within 1.3 mm of the left lower lid's edge, whose inner side the lids' resting
+    on the globe turns towards the viewer. The sockets' rims are the lid edges themselves."""
+    from facerecon.fitting.expressions import Globe, _one_ring_mean, rest_lids
+    from facerecon.fitting.eyes import lid_edges, place_eyes, with_sockets
+    from facerecon.fitting.geometry import RayCaster
+    from facerecon.volume.mesh import Mesh
+
+    result, _, _ = fitted
+    frame = {k: np.asarray(v) for k, v in result.extra["head_frame"].items()}
+    eyes, _ = place_eyes(result.skull_landmarks, frame["left"], frame["anterior"], frame["superior"])
+    lids = template.region_mask("eyelids")
+    globes = [Globe(e.centre, 12.0, (e.apex - e.centre) / np.linalg.norm(e.apex - e.centre)) for e in eyes]
+    head = Mesh(rest_lids(result.mesh.vertices, lids, globes, _one_ring_mean(result.mesh.faces,
+                                                                            len(result.mesh.vertices)))[0],
+                result.mesh.faces)  # fmt: skip
+    edges = lid_edges(head.faces, lids)
+    assert len(edges) == 2
+    socketed = with_sockets(eyes, head.vertices, edges, frame["left"])
+    for bare, eye in zip(eyes, socketed, strict=True):
+        edge = min(edges, key=lambda e: float(np.linalg.norm(head.vertices[e].mean(0) - eye.centre)))
+        # The socket's open boundary is the lid edge: no gap between the lids and the socket.
+        rim = eye.mesh.vertices[len(bare.mesh.vertices):][: len(edge)]
+        np.testing.assert_array_equal(rim, head.vertices[edge])
+        gaze = globes[eyes.index(bare)].gaze
+        u = np.cross(frame["superior"], gaze)
+        u /= np.linalg.norm(u)
+        v = np.cross(gaze, u)
+        ring = np.column_stack([(head.vertices[edge] - eye.centre) @ u, (head.vertices[edge] - eye.centre) @ v])
+        grid = np.stack(np.meshgrid(np.arange(-25.0, 25.0, 0.5), np.arange(-15.0, 15.0, 0.5)), -1).reshape(-1, 2)
+        inside = _in_polygon(grid, ring)
+        origins = eye.centre + 60.0 * gaze + grid[inside, :1] * u + grid[inside, 1:] * v
+        ahead = np.tile(-gaze, (len(origins), 1))
+        seen_head = RayCaster(head).first_hit(origins, ahead)
+        for mesh, expect_hole in ((bare.mesh, True), (eye.mesh, False)):
+            seen_eye = RayCaster(mesh).first_hit(origins, ahead)
+            head_first = seen_head.hit & (~seen_eye.hit | (seen_head.distance < seen_eye.distance))
+            # The inside of the head: the back of one of its triangles (the head's normals point out).
+            back = head.face_normals()[np.maximum(seen_head.triangle, 0)] @ -gaze > 0
+            hole = head_first & back
+            # How far inside the opening (its outline seen from the front) each such ray passes.
+            a, b = ring, np.roll(ring, -1, axis=0)
+            q = grid[inside][hole]
+            t = np.clip(np.einsum("kij,ij->ki", q[:, None] - a, b - a) / np.einsum("ij,ij->i", b - a, b - a), 0, 1)
+            rim = np.linalg.norm(a + t[..., None] * (b - a) - q[:, None], axis=2).min(1) if len(q) else np.zeros(0)
+            if expect_hole:
+                assert hole.mean() > 0.05, (eye.side, hole.mean())
+            else:
+                assert hole.mean() < 0.01 and (rim < 1.5).all(), (eye.side, hole.mean(), rim)
+
+
+def _in_polygon(points: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """Even-odd rule: which 2-D `points` lie inside the closed polygon `ring` (K, 2)."""
+    x, y = points[:, :1], points[:, 1:]
+    a, b = ring, np.roll(ring, -1, axis=0)
+    crosses = ((a[:, 1] > y) != (b[:, 1] > y)) & (
+        x < a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / np.where(b[:, 1] == a[:, 1], 1e-12, b[:, 1] - a[:, 1]))
+    return crosses.sum(1) % 2 == 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from facerecon.fitting.frame import head_frame
 from facerecon.fitting.geometry import ClosestPoint
 from facerecon.fitting.landmarks import LandmarkSet, read_markups
 from facerecon.resources import resource_path
+from facerecon.volume.mesh import Mesh
 
 SAMPLE = resource_path("samples", "vhf")
 
@@ -61,3 +64,35 @@ def test_the_globes_clear_the_orbit_bone(sample):
     for e in eyes:
         signed, _, _ = closest.signed(e.mesh.vertices)
         assert signed.min() > 0.0, (e.side, signed.min())
+
+
+def test_the_template_s_eye_openings_and_their_sockets(sample, template):
+    """The template's lids end at two open edges, one per eye; each socket starts on its edge, ends just inside
+    the globe and is pink only at the inner corner (the caruncle), the conjunctiva's near-white elsewhere."""
+    from facerecon.fitting.eyes import CARUNCLE_RGB, CONJUNCTIVA_RGB, SOCKET_INSIDE_MM, lid_edges, with_sockets
+
+    landmarks, frame = sample
+    lids = template.region_mask("eyelids")
+    edges = lid_edges(template.mesh.faces, lids)
+    assert len(edges) == 2 and all(len(e) >= 20 and lids[e].mean() > 0.5 for e in edges)
+    # On the template itself (its axes as the sample's: left, anterior, superior), the sample's eyes moved to 8 mm
+    # behind the middle of the template's openings on their sides.
+    eyes, _ = place_eyes(landmarks, frame.left, frame.anterior, frame.superior)
+    middles = [template.mesh.vertices[e].mean(0) for e in edges]
+    moved = []
+    for eye in eyes:
+        side = 1.0 if eye.side == "L" else -1.0
+        d = max(middles, key=lambda c: side * float(c @ frame.left)) - 8.0 * frame.anterior - eye.centre
+        moved.append(dataclasses.replace(eye, centre=eye.centre + d, apex=eye.apex + d,
+                                         mesh=Mesh(eye.mesh.vertices + d, eye.mesh.faces)))  # fmt: skip
+    for bare, eye in zip(moved, with_sockets(moved, template.mesh.vertices, edges, frame.left), strict=True):
+        n = len(bare.mesh.vertices)
+        edge = min(edges, key=lambda e: float(np.linalg.norm(template.mesh.vertices[e].mean(0) - bare.centre)))
+        k = len(edge)
+        np.testing.assert_array_equal(eye.mesh.vertices[n:n + k], template.mesh.vertices[edge])
+        inner = np.linalg.norm(eye.mesh.vertices[n + k:n + 2 * k] - bare.centre, axis=1)
+        np.testing.assert_allclose(inner, EYE_RADIUS_MM - SOCKET_INSIDE_MM, atol=1e-9)
+        rim = eye.colours[n:n + k].astype(float) / 255
+        towards = template.mesh.vertices[edge] @ (-frame.left if bare.side == "L" else frame.left)
+        np.testing.assert_allclose(rim[np.argmax(towards)], CARUNCLE_RGB, atol=1 / 255)
+        np.testing.assert_allclose(rim[np.argmin(towards)], CONJUNCTIVA_RGB, atol=1 / 255)
