@@ -383,6 +383,7 @@ def reconstruct(
             notes.append(f"{i}: {source}")
     q = s + d[:, None] * normals
     inside = ctx.inside_hull(q)
+    in_hull = {ids[k]: round(float(inside[k]), 1) for k in np.flatnonzero(inside > HULL_INSIDE_MM)}
     for k in np.flatnonzero(inside > HULL_INSIDE_MM):
         notes.append(f"{ids[k]}: its skin target lies {inside[k]:.0f} mm inside the skull's convex hull (more than "
                      f"{HULL_INSIDE_MM:g} mm): its depth ray runs into a cavity, not to the skin; not used")
@@ -449,7 +450,7 @@ def reconstruct(
 
     # Automatic extra landmarks (paper §4.2).
     t = time.perf_counter()
-    extra_info: dict[str, Any] = {"count": 0, "points": [], "skin_partners": slid}
+    extra_info: dict[str, Any] = {"count": 0, "points": [], "skin_partners": slid, "targets_inside_skull_mm": in_hull}
     rays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     first_skin = skin
     src, dst, pair_names = p, q, list(ids)

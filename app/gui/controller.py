@@ -182,6 +182,12 @@ class CaseController(QObject):
         if name == "detect":
             self.landmarksChanged.emit()
             self.guidesChanged.emit()
+        if name == "fit" and self.case.reconstruction is not None:
+            from facerecon.session.records import fit_left_out
+
+            told = fit_left_out(self.case.reconstruction)
+            if told:
+                self.message.emit(f"fit: {told}")
         if name in ("fit", "detect", "extract"):
             self.reconstructionChanged.emit()
         if name == "evaluate":

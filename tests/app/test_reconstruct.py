@@ -213,6 +213,12 @@ def test_a_target_the_depth_ray_puts_deep_inside_the_skull_is_not_used(sample_fi
     assert "a" not in result.pair_names and "a" not in result.depths and "a" not in result.skull_landmarks
     assert any(n.startswith("a: its skin target lies") and "not used" in n for n in result.notes)
     assert {"g", "pog", "sd"} <= set(result.pair_names)
+    # The record and the workstation's status bar say it too.
+    from facerecon.session.records import fit_left_out
+
+    assert result.extra["targets_inside_skull_mm"]["a"] > HULL_INSIDE_MM
+    told = fit_left_out(result)
+    assert told.startswith("not used: a (") and "spm2_L (" in told and "inside the skull's hull" in told
 
 
 @pytest.mark.parametrize("face_model", ["none", "ict"])

@@ -56,6 +56,10 @@ def test_the_window_shows_the_case(window):
     # The palette lists every landmark with its status; the 3D view has its actors.
     palette = window.modules["landmarks"]
     assert palette.items["g"].text(1) == "placed" and palette.items["prn"].text(1) == "from hints"
+    # The sample's supra M2 are placed but the fit left them out (their depth rays look down into the edentulous
+    # mouth): the palette says so, and why in the tooltip.
+    assert palette.items["spm2_L"].text(1) == "placed; not fitted" and "inside the skull" in palette.review.text()
+    assert "into a cavity" in palette.items["spm2_L"].toolTip(1)
     assert {"skull", "skin", "reconstruction", "landmarks", "needles"} <= set(window.view3d.actors)
     assert (window.ctl.case_dir / "case.json").is_file()  # written as soon as it was open
 

@@ -39,6 +39,7 @@ class LandmarksModule(Module):
         self.tree = QTreeWidget()
         self.tree.setHeaderLabels(["landmark", "status", "confidence"])
         self.tree.setColumnWidth(0, 120)
+        self.tree.setColumnWidth(1, 160)  # "automatic (low, check); not fitted"
         self.tree.itemSelectionChanged.connect(self._selected)
         layout.addWidget(self.tree, 1)
         row = QHBoxLayout()
@@ -97,26 +98,33 @@ class LandmarksModule(Module):
         case = self.ctl.case
         nxt = self.next_pending()
         skin = case.reconstruction.skin_targets if case.reconstruction is not None else None
+        # Placed, but the fit left them out: their skin targets lay inside the skull (the depth ray ran into a cavity).
+        unfitted = (case.reconstruction.extra.get("targets_inside_skull_mm") or {}) if case.reconstruction else {}
         for name, item in self.items.items():
             lm = case.landmarks.get(name)
             if lm is None:  # skin-only: derived by the hints from the skull
                 item.setText(1, "from hints" if skin is not None and name in skin else "—")
                 item.setText(2, "")
                 continue
-            item.setText(1, lm.status + (" (low, check)" if lm.low_confidence else ""))
+            item.setText(1, lm.status + (" (low, check)" if lm.low_confidence else "")
+                         + ("; not fitted" if name in unfitted else ""))  # fmt: skip
             item.setText(2, "" if lm.confidence is None or lm.status != "automatic" else f"{lm.confidence:.2f}")
             item.setForeground(1, QBrush(confidence_colour(lm)) if lm.defined else QBrush(QColor(140, 140, 140)))
             font = QFont()
             font.setBold(name == nxt)
             item.setFont(0, font)
-            item.setToolTip(1, lm.reason or lm.status)
+            item.setToolTip(1, (lm.reason or lm.status) + (
+                f"\nnot used by the fit: its skin target lay {unfitted[name]:g} mm inside the skull's hull (the depth "
+                "ray runs into a cavity): move it, or give its depth direction (reconstruct --direction)"
+                if name in unfitted else ""))
         low = case.low_confidence_landmarks()
         undefined = [n for n, lm in case.landmarks.items() if lm.status == "undefined"]
         self.review.setText(
             f"<b>{len(case.defined_landmarks())}</b> of {len(case.landmarks)} placed; "
             f"next pending: <b>{nxt or 'none'}</b><br>"
             f"check (confidence &lt; {LOW_CONFIDENCE:g}): {', '.join(low) or 'none'}<br>"
-            f"undefined (not in the scan): {', '.join(undefined) or 'none'}")
+            f"undefined (not in the scan): {', '.join(undefined) or 'none'}"
+            + (f"<br>not used by the fit (target inside the skull): {', '.join(unfitted)}" if unfitted else ""))
         if self.state.placing and self.state.active_landmark and case.landmarks[self.state.active_landmark].defined \
                 and nxt is not None and self.ctl.case.landmarks[self.state.active_landmark].status == "placed":
             self.state.set_active(nxt)  # placing walks through the pending landmarks
