@@ -746,8 +746,9 @@ def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions
     """The reconstruction after one skull landmark moved to `skull_point_lps`, or after the `guides` changed,
     in tens of milliseconds: the moved landmark gets its skin target again (its table depth along the skull normal
     at the new point, or its overridden direction), then the hints and the last warp are redone. The similarity
-    alignment, the face model's weights, the extra landmarks and their skin partners are those of the full fit
-    (they change little for one landmark); a full :func:`reconstruct` redoes them.
+    alignment, the face model's weights, every landmark's skin partner (:func:`partners_on_rays`; the moved one
+    keeps its own) and the extra landmarks with theirs are those of the full fit (they change little for one
+    landmark), as is which targets lay inside the skull; a full :func:`reconstruct` redoes them.
 
     Raises
     ------
@@ -776,8 +777,9 @@ def refit(result: Reconstruction, ctx: SkullContext, options: ReconstructOptions
     hb = HintBase(list(hb.pair_names), hb.source, target, hb.skin_only, hb.skin_only_source, skull_points, hb.frame)
     src, dst, names, warp, skin, hint_report, skin_targets, folds = _rewarp(result, hb, guides, options)
     what = f"skull landmark {landmark} moved" if landmark is not None else "guides changed"
-    note = (f"refitted after: {what} (hints and last warp redone; similarity, face model weights, extra landmarks, "
-            "the pairs let go against folds and the skin-skull figures are those of the last full fit)")  # fmt: skip
+    note = (f"refitted after: {what} (hints and last warp redone; similarity, face model weights, skin partners, "
+            "extra landmarks, the pairs let go against folds and the skin-skull figures are those of the last full "
+            "fit)")  # fmt: skip
     return dataclasses.replace(result, mesh=skin, skull_landmarks=skull_landmarks, skin_targets=skin_targets,
                                depths=depths, hints=hint_report, notes=[*result.notes, note], pair_names=names,
                                pairs_source=src, pairs_target=dst, hint_base=hb, folds=folds)  # fmt: skip

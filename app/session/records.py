@@ -114,16 +114,6 @@ def input_record(case: Case) -> dict[str, Any]:
 
 
 # --- extract ---------------------------------------------------------------------------------------------------
-def fit_left_out(result) -> str:
-    """What a fit did not use and why, in a line for the CLI and the status bar ("" when it used everything):
-    the landmarks whose skin targets lay inside the skull (:data:`.reconstruct.HULL_INSIDE_MM`)."""
-    deep = result.extra.get("targets_inside_skull_mm") or {}
-    if not deep:
-        return ""
-    return ("not used: " + ", ".join(f"{n} ({v:g} mm)" for n, v in deep.items())
-            + ": the skin targets lie that deep inside the skull's hull (the depth rays run into a cavity)")
-
-
 def left_out(info: dict[str, Any]) -> list[str]:
     """What the extraction found that is not the patient's skin or skull, and what it changed of the skin, in a few
     words each; `info` is ``extract.json`` or the surfaces' own record (the same keys)."""
@@ -267,6 +257,16 @@ def landmarks_record(case: Case, source: dict[str, Any], outputs: dict[str, str]
 
 
 # --- reconstruct -----------------------------------------------------------------------------------------------
+def fit_left_out(result) -> str:
+    """What a fit did not use and why, in a line for the CLI and the status bar ("" when it used everything):
+    the landmarks whose skin targets lay inside the skull (:data:`.reconstruct.HULL_INSIDE_MM`)."""
+    deep = result.extra.get("targets_inside_skull_mm") or {}
+    if not deep:
+        return ""
+    return ("not used: " + ", ".join(f"{n} ({v:g} mm)" for n, v in deep.items())
+            + ": the skin targets lie that deep inside the skull's hull (the depth rays run into a cavity)")
+
+
 def write_obj(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, path: Path, comments: list[str],
               material: str | None = None) -> None:  # fmt: skip
     """Wavefront OBJ with texture coordinates (positions in LPS mm, stated in the header); with `material`, it
