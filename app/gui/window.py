@@ -70,9 +70,15 @@ class MainWindow(QMainWindow):
         self.ctl.busyChanged.connect(self._busy)
         self.ctl.caseOpened.connect(self._opened)
         self.ctl.surfacesChanged.connect(self._centre_cursor)
-        self.ctl.saved.connect(lambda d: self.statusBar().showMessage(f"saved {d}", 3000))
+        self.ctl.saved.connect(self._saved)
         self.errors: list[tuple[str, str]] = []
         self._maximised: QWidget | None = None
+
+    def _saved(self, folder: str) -> None:
+        """The autosave's notice, unless a message is showing (what a step left out, an error): it would hide it."""
+        bar = self.statusBar()
+        if not bar.currentMessage() or bar.currentMessage().startswith("saved "):
+            bar.showMessage(f"saved {folder}", 3000)
 
     # --- building ---------------------------------------------------------------------------------------------
     def _build_status(self) -> None:
