@@ -183,7 +183,7 @@ def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool,
                               title=f"{case.title} {t_.sex} {t_.build}",
                               texture=(texture_uv(case.template), case.template.face_uv, look.image),
                               eyes=[(e.mesh, e.colours) for e in records.eye_sockets(
-                                  case.template, look, case.reconstruction.mesh.vertices)],
+                                  look, case.reconstruction.mesh.vertices)],
                               provenance={"Software": "facerecon reconstruct",
                                           "Source": "; ".join(records.mesh_comments(case, "reconstruct"))})  # fmt: skip
         pictures.update(RECON_PREVIEW)

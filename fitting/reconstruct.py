@@ -383,12 +383,13 @@ def reconstruct(
             notes.append(f"{i}: {source}")
     q = s + d[:, None] * normals
     inside = ctx.inside_hull(q)
-    in_hull = {ids[k]: round(float(inside[k]), 1) for k in np.flatnonzero(inside > HULL_INSIDE_MM)}
-    for k in np.flatnonzero(inside > HULL_INSIDE_MM):
+    keep = inside <= HULL_INSIDE_MM
+    in_hull: dict[str, float] = {}
+    for k in np.flatnonzero(~keep):
+        in_hull[ids[k]] = round(float(inside[k]), 1)
         notes.append(f"{ids[k]}: its skin target lies {inside[k]:.0f} mm inside the skull's convex hull (more than "
                      f"{HULL_INSIDE_MM:g} mm): its depth ray runs into a cavity, not to the skin; not used")
         del depths[ids[k]]
-    keep = inside <= HULL_INSIDE_MM
     if keep.sum() < 4:
         raise ReconstructionError(f"only {int(keep.sum())} skull landmarks have a skin target outside the skull; "
                                   "at least 4 are needed")  # fmt: skip

@@ -501,6 +501,7 @@ class Look:
     eyes: list[Eye]
     eye_notes: list[str]
     left: np.ndarray  # the head's left (unit, LPS): which way the eyes' inner corners lie
+    lid_edges: list[np.ndarray]  # the template's eye openings (:func:`.eyes.lid_edges`), where the sockets start
 
 
 def head_look(case: Case, colours: Colours | None = None) -> Look:
@@ -510,14 +511,15 @@ def head_look(case: Case, colours: Colours | None = None) -> Look:
     frame = {k: np.asarray(v, float) for k, v in result.extra["head_frame"].items()}
     eyes, notes = place_eyes(result.skull_landmarks, frame["left"], frame["anterior"], frame["superior"],
                              colours.iris)  # fmt: skip
-    return Look(colours, texture(case.template, colours), eyes, notes, frame["left"])
+    template = case.template
+    return Look(colours, texture(template, colours), eyes, notes, frame["left"],
+                lid_edges(template.mesh.faces, template.region_mask("eyelids")))
 
 
-def eye_sockets(template, look: Look, vertices: np.ndarray, eyes: list[Eye] | None = None) -> list[Eye]:
-    """The eyes of `look` (or `eyes`) with the sockets behind the lid edges of the head as `vertices` (template
-    order) has it (:func:`.eyes.with_sockets`)."""
-    edges = lid_edges(template.mesh.faces, template.region_mask("eyelids"))
-    return with_sockets(look.eyes if eyes is None else eyes, vertices, edges, look.left)
+def eye_sockets(look: Look, vertices: np.ndarray) -> list[Eye]:
+    """The eyes of `look` with the sockets behind the lid edges of the head as `vertices` (template order) has it
+    (:func:`.eyes.with_sockets`)."""
+    return with_sockets(look.eyes, vertices, look.lid_edges, look.left)
 
 
 def write_textured(poser: Poser, template, look: Look, out: Path, comments: list[str]) -> dict[str, str]:
@@ -540,9 +542,9 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
     posed = {n: poser.pose(ex.shape_weights(n)).vertices for n in PRESETS if n != "neutral"}
     targets = {n: v - shown for n, v in posed.items()}
     # The sockets follow the lids: the eyes' morph targets move them with each preset's lid edges.
-    eyes = eye_sockets(template, look, shown)
-    eye_targets = [{n: eye_sockets(template, look, v, [bare])[0].mesh.vertices - e.mesh.vertices
-                    for n, v in posed.items()} for bare, e in zip(look.eyes, eyes, strict=True)]  # fmt: skip
+    eyes = eye_sockets(look, shown)
+    moved = {n: eye_sockets(look, v) for n, v in posed.items()}
+    eye_targets = [{n: m[k].mesh.vertices - e.mesh.vertices for n, m in moved.items()} for k, e in enumerate(eyes)]
     files: dict[str, str] = {}
     if eyes:
         offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
