@@ -28,9 +28,9 @@ from facerecon.volume.progress import CancelToken, Progress, monitor, scaled
 PREVIEW = {"preview.png": "front and left renders: skull inside translucent skin"}
 LANDMARKS_PICTURE = {"landmarks.png": "labelled front and side views of the skull in the head's own frame, "
                                       "coloured by confidence"}  # fmt: skip
-# Read by evaluate (the texture and the eyes for the report's picture of the head in colour).
+# Read by evaluate (the texture, the eyes and the mouth for the report's picture of the head in colour).
 RECONSTRUCTION_READ = ("reconstruction.ply", "reconstruction.json", "skull_landmarks.mrk.json",
-                       "reconstruction_texture.png", "eyes.ply")
+                       "reconstruction_texture.png", "eyes.ply", "mouth.ply")
 RECON_PREVIEW = {"preview.png": "front and left: reconstruction over the skull, and over the true skin"}
 
 
@@ -182,8 +182,7 @@ def _write_reconstruction(case: Case, out: Path, automatic: bool, preview: bool,
         render_reconstruction(case.reconstruction.mesh, s.skull, s.skin, out / "preview.png",
                               title=f"{case.title} {t_.sex} {t_.build}",
                               texture=(texture_uv(case.template), case.template.face_uv, look.image),
-                              eyes=[(e.mesh, e.colours) for e in records.eye_sockets(
-                                  look, case.reconstruction.mesh.vertices)],
+                              parts=records.head_parts(look, case.reconstruction.mesh.vertices),
                               provenance={"Software": "facerecon reconstruct",
                                           "Source": "; ".join(records.mesh_comments(case, "reconstruct"))})  # fmt: skip
         pictures.update(RECON_PREVIEW)

@@ -19,7 +19,7 @@ from facerecon.volume.errors import FaceReconError
 
 from .template import Template
 
-__all__ = ["DEFAULT_COLOURS", "Colours", "ColourError", "parse_hsv", "texture", "texture_uv", "uv_tiles"]
+__all__ = ["DEFAULT_COLOURS", "Colours", "ColourError", "hsv_rgb", "parse_hsv", "texture", "texture_uv", "uv_tiles"]
 
 
 class ColourError(FaceReconError, ValueError):
@@ -52,7 +52,8 @@ def parse_hsv(text: str, what: str) -> tuple[float, float, float]:
     return h, s, v
 
 
-def _rgb(hsv: tuple[float, float, float]) -> np.ndarray:
+def hsv_rgb(hsv: tuple[float, float, float]) -> np.ndarray:
+    """An HSV triple (hue in degrees) as RGB in [0, 1]."""
     return np.array(colorsys.hsv_to_rgb(hsv[0] / 360.0, hsv[1], hsv[2]))
 
 
@@ -82,10 +83,10 @@ def texture(template: Template, colours: Colours = DEFAULT_COLOURS, size: int = 
         for f in np.flatnonzero(region == codes.get(name)):
             rr, cc = polygon(shape[0] - 1 - px[f, :, 1], px[f, :, 0], shape=shape)
             mask[rr, cc] = 1.0
-    out = np.broadcast_to(_rgb(colours.skin), (*shape, 3)).copy()
+    out = np.broadcast_to(hsv_rgb(colours.skin), (*shape, 3)).copy()
     for name, hsv in (("lips", colours.lips), ("eyebrows", colours.brows)):
         # Twice the blurred mask: the region keeps its own colour up to its edge, and fades out beyond it.
         blurred = ndimage.gaussian_filter(masks[name], EDGE_BLUR_TEXELS * size / TEXTURE_SIZE)
         w = np.clip(2.0 * blurred, 0.0, 1.0)[..., None]
-        out = out * (1.0 - w) + _rgb(hsv) * w
+        out = out * (1.0 - w) + hsv_rgb(hsv) * w
     return np.round(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)

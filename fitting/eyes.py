@@ -34,6 +34,7 @@ import numpy as np
 
 from facerecon.volume.mesh import Mesh
 
+from .geometry import open_loops
 from .landmarks import LandmarkSet
 
 __all__ = ["DEFAULT_IRIS", "Eye", "eye_mesh", "lid_edges", "place_eyes", "socket", "with_sockets"]
@@ -117,28 +118,7 @@ def eye_mesh(centre: np.ndarray, forward: np.ndarray, up: np.ndarray, iris_hsv: 
 def lid_edges(faces: np.ndarray, lids: np.ndarray) -> list[np.ndarray]:
     """The open edges of a head mesh that run through its eyelids (`lids`: per vertex), each as an ordered loop
     of vertex ids: the template's eye openings."""
-    edges = np.sort(np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    unique, count = np.unique(edges, axis=0, return_counts=True)
-    following: dict[int, list[int]] = {}
-    for a, b in unique[count == 1]:
-        following.setdefault(int(a), []).append(int(b))
-        following.setdefault(int(b), []).append(int(a))
-    loops, seen = [], set()
-    for start in following:
-        if start in seen:
-            continue
-        loop, prev, here = [start], -1, start
-        seen.add(start)
-        while True:
-            ahead = [v for v in following[here] if v != prev]
-            if not ahead or ahead[0] == start or ahead[0] in seen:
-                break
-            prev, here = here, ahead[0]
-            loop.append(here)
-            seen.add(here)
-        if len(loop) >= 3 and lids[loop].mean() > 0.5:
-            loops.append(np.array(loop, np.int64))
-    return loops
+    return open_loops(faces, lids)
 
 
 def socket(eye: Eye, edge: np.ndarray, medial: np.ndarray) -> tuple[Mesh, np.ndarray]:

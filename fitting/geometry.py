@@ -196,3 +196,31 @@ def smoothed_normals(mesh: Mesh, points: np.ndarray, *, radius_mm: float, tree: 
             ids = [int(tree.query(points[i])[1])]
         out[i] = area_normals[ids].sum(0)
     return _unit(out)
+
+
+def open_loops(faces: np.ndarray, where: np.ndarray) -> list[np.ndarray]:
+    """The open edges of a triangle mesh (edges of one triangle only) that run mostly through the vertices
+    `where` marks (per vertex, bool or 0-1), each as an ordered loop of vertex ids: a head's eye openings with
+    its eyelids, its mouth with its lips."""
+    edges = np.sort(np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    following: dict[int, list[int]] = {}
+    for a, b in unique[count == 1]:
+        following.setdefault(int(a), []).append(int(b))
+        following.setdefault(int(b), []).append(int(a))
+    loops, seen = [], set()
+    for start in following:
+        if start in seen:
+            continue
+        loop, prev, here = [start], -1, start
+        seen.add(start)
+        while True:
+            ahead = [v for v in following[here] if v != prev]
+            if not ahead or ahead[0] == start or ahead[0] in seen:
+                break
+            prev, here = here, ahead[0]
+            loop.append(here)
+            seen.add(here)
+        if len(loop) >= 3 and np.asarray(where, float)[loop].mean() > 0.5:
+            loops.append(np.array(loop, np.int64))
+    return loops

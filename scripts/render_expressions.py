@@ -10,8 +10,8 @@ Usage::
 
 The presets are posed by `facerecon pose` itself (the folder's own fit, the jaw about the skull's hinge, the skin
 kept out of the bone; ``reconstruction_NAME.ply`` written into the folder); the texture and the eyes' colours are
-the folder's (``reconstruction_texture.png``, ``eyes.ply``), the eyes' sockets follow each preset's lids as the
-glb's morph targets do.
+the folder's (``reconstruction_texture.png``, ``eyes.ply``), the eyes' sockets follow each preset's lids and the
+mouth's inside its lips, as the glb's morph targets do.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from facerecon.fitting.colour import texture_uv
 from facerecon.fitting.expressions import PRESETS, shipped_expressions
 from facerecon.fitting.eyes import lid_edges, place_eyes, with_sockets
 from facerecon.fitting.landmarks import read_markups
+from facerecon.fitting.mouth import cavity, mouth_edge
 from facerecon.fitting.template import load_template
 from facerecon.jobs import pose
 from facerecon.render import add_meshes, centre_radius, head_meshes, panels, set_view, write_png
@@ -55,12 +56,17 @@ def main(argv: list[str] | None = None) -> int:
     else:
         bare = []
     edges = lid_edges(template.mesh.faces, template.region_mask("eyelids"))
+    lips = mouth_edge(template.mesh.faces, template.region_mask("lips"))
+    mouth_ply = args.folder / "mouth.ply"  # the folder's lip colour: the cavity's colours, laid out as every cavity's
+    mouth_rgb = read_ply_colours(mouth_ply) if mouth_ply.is_file() else None
     centre, radius = centre_radius(head)
     with panels((2, len(PRESETS)), (220 * len(PRESETS), 470)) as pl:
         for k, name in enumerate(PRESETS):
             posed = read_ply(args.folder / made[name]["file"])
-            eyes = [(e.mesh, e.colours) for e in with_sockets(bare, posed.vertices, edges, frame["left"])]
-            meshes = head_meshes(posed, (texture_uv(template), template.face_uv, image), eyes)
+            parts = [(e.mesh, e.colours) for e in with_sockets(bare, posed.vertices, edges, frame["left"])]
+            if mouth_rgb is not None:
+                parts.append((cavity(posed.vertices[lips], frame["anterior"], (0.0, 0.0, 0.0))[0], mouth_rgb))
+            meshes = head_meshes(posed, (texture_uv(template), template.face_uv, image), parts)
             for row, view in enumerate(("front", "oblique")):
                 pl.subplot(row, k)
                 pl.set_background("#f4f1ec")

@@ -2,7 +2,8 @@
 
 glTF has +Y up, metres, and the asset facing +Z; the meshes here are LPS millimetres, so a point (L, P, S) is
 written as (L, S, -P) / 1000 (a rotation, handedness kept: the face, towards -P, looks along +Z), about a given
-centre so that a viewer opens the head in front of it. Each mesh is one node with its name; per-corner texture
+centre so that a viewer opens the head in front of it. Each mesh is one node with its name, made of one
+primitive or more (each its own material: the skin and the mouth's inside behind it); per-corner texture
 coordinates are turned into glTF's per-vertex ones by splitting vertices at UV seams; morph targets (POSITION
 displacements) carry names in ``mesh.extras.targetNames``, as Blender, three.js and Babylon read them.
 """
@@ -37,6 +38,8 @@ class GltfMesh:
     colour: tuple[float, float, float] = (0.8, 0.8, 0.8)
     targets: dict[str, np.ndarray] = field(default_factory=dict)
     vertex_colours: np.ndarray | None = None  # (V, 3) uint8 RGB, multiplied with the colour
+    #: Further primitives of this mesh (each names its material; glTF has them carry the same morph targets).
+    parts: list[GltfMesh] = field(default_factory=list)
 
 
 def to_gltf_frame(points_lps: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -75,8 +78,9 @@ def write_glb(path: str | Path, meshes: list[GltfMesh], *, centre: np.ndarray, e
         accessors.append(acc)
         return len(accessors) - 1
 
-    gl_meshes, nodes, materials, textures, images = [], [], [], [], []
-    for m in meshes:
+    materials, textures, images = [], [], []
+
+    def primitive(m: GltfMesh) -> g.Primitive:
         keep, tris, uv = _split_at_seams(m)
         pos = to_gltf_frame(m.mesh.vertices[keep], centre).astype(np.float32)
         nrm = (m.mesh.vertex_normals()[keep] @ _LPS_TO_GLTF.T * 1000.0).astype(np.float32)
@@ -97,11 +101,17 @@ def write_glb(path: str | Path, meshes: list[GltfMesh], *, centre: np.ndarray, e
         materials.append(g.Material(name=m.name, pbrMetallicRoughness=pbr, doubleSided=False))
         targets = [{"POSITION": add((np.asarray(d)[keep] @ _LPS_TO_GLTF.T).astype(np.float32), g.VEC3, g.FLOAT,
                                     g.ARRAY_BUFFER, minmax=True)} for d in m.targets.values()]  # fmt: skip
-        prim = g.Primitive(attributes=attrs, indices=add(tris.astype(np.uint32).ravel(), g.SCALAR, g.UNSIGNED_INT,
+        return g.Primitive(attributes=attrs, indices=add(tris.astype(np.uint32).ravel(), g.SCALAR, g.UNSIGNED_INT,
                                                          g.ELEMENT_ARRAY_BUFFER),
                            material=len(materials) - 1, targets=targets or None)  # fmt: skip
-        gl_meshes.append(g.Mesh(name=m.name, primitives=[prim], weights=[0.0] * len(targets) or None,
-                                extras={"targetNames": list(m.targets)} if targets else {}))  # fmt: skip
+
+    gl_meshes, nodes = [], []
+    for m in meshes:
+        if any(list(p.targets) != list(m.targets) for p in m.parts):
+            raise ValueError(f"mesh {m.name}: its parts must carry its morph targets ({list(m.targets)})")
+        gl_meshes.append(g.Mesh(name=m.name, primitives=[primitive(p) for p in (m, *m.parts)],
+                                weights=[0.0] * len(m.targets) or None,
+                                extras={"targetNames": list(m.targets)} if m.targets else {}))  # fmt: skip
         nodes.append(g.Node(name=m.name, mesh=len(gl_meshes) - 1))
     gltf = g.GLTF2(asset=g.Asset(generator="facerecon (pygltflib)", version="2.0", extras=extras),
                    scene=0, scenes=[g.Scene(name="reconstruction", nodes=list(range(len(nodes))))], nodes=nodes,

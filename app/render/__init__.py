@@ -134,15 +134,15 @@ def textured(mesh: Mesh, uv: np.ndarray, face_uv: np.ndarray, image: np.ndarray)
 
 
 def head_meshes(recon: Mesh, texture: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                eyes: list[tuple[Mesh, np.ndarray]] = ()) -> list[tuple[Any, Any, float]]:  # fmt: skip
-    """The head for :func:`add_meshes`: in skin colour, or with `texture` ((uv, face_uv, image)); and the `eyes`
-    ((mesh, RGB per vertex))."""
+                parts: list[tuple[Mesh, np.ndarray]] = ()) -> list[tuple[Any, Any, float]]:  # fmt: skip
+    """The head for :func:`add_meshes`: in skin colour, or with `texture` ((uv, face_uv, image)); and its `parts`
+    ((mesh, RGB per vertex): the eyes, the mouth's inside)."""
     meshes = [(*textured(recon, *texture), 1.0)] if texture is not None else [(to_pyvista(recon, normals=False),
                                                                                  SKIN_RGB, 1.0)]  # fmt: skip
-    for mesh, rgb in eyes:
-        eye = to_pyvista(mesh, normals=False)
-        eye.point_data["RGB"] = rgb
-        meshes.append((eye, "RGB", 1.0))
+    for mesh, rgb in parts:
+        part = to_pyvista(mesh, normals=False)
+        part.point_data["RGB"] = rgb
+        meshes.append((part, "RGB", 1.0))
     return meshes
 
 
@@ -161,16 +161,17 @@ def add_meshes(plotter, meshes: list[tuple[Any, Any, float]]) -> None:
 def render_reconstruction(
     recon: Mesh, skull: Mesh, true_skin: Mesh | None, path: str | Path, *, title: str = "", window_size=(1400, 1300),
     provenance: dict[str, str] | None = None, texture: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-    eyes: list[tuple[Mesh, np.ndarray]] = (),
+    parts: list[tuple[Mesh, np.ndarray]] = (),
 ) -> Path:
-    """2 × 2 panel: the reconstruction front and left (in colour with `texture`, (uv, face_uv, image), and the
-    `eyes`, (mesh, RGB per vertex)); over the skull (front); over the true skin (left)."""
+    """2 × 2 panel: the reconstruction front and left (in colour with `texture`, (uv, face_uv, image), and its
+    `parts`, (mesh, RGB per vertex): the eyes, the mouth's inside); over the skull (front); over the true skin
+    (left)."""
     path = Path(path)
     with panels((2, 2), window_size) as plotter:
         recon_pv, skull_pv = to_pyvista(recon, normals=False), to_pyvista(skull, normals=False)
         truth_pv = to_pyvista(true_skin, normals=False) if true_skin is not None else None
         centre, radius = centre_radius(recon)
-        coloured = head_meshes(recon, texture, eyes)
+        coloured = head_meshes(recon, texture, parts)
         views = [
             ((0, 0), "front", "reconstruction", coloured),
             ((0, 1), "left", "reconstruction", coloured),

@@ -93,10 +93,11 @@ def _three_views(recon: Mesh, rgb: np.ndarray, window_size) -> bytes:
 
 
 def render_face(recon: Mesh, texture: tuple[np.ndarray, np.ndarray, np.ndarray],
-                eyes: list[tuple[Mesh, np.ndarray]], window_size=(960, 400)) -> bytes:  # fmt: skip
-    """Front, left and oblique: the head with its texture ((uv, face_uv, image)) and its eyes (mesh, RGB)."""
+                parts: list[tuple[Mesh, np.ndarray]], window_size=(960, 400)) -> bytes:  # fmt: skip
+    """Front, left and oblique: the head with its texture ((uv, face_uv, image)) and its eyes and mouth's
+    inside (mesh, RGB)."""
     with panels((1, 3), window_size) as plotter:
-        meshes = head_meshes(recon, texture, eyes)
+        meshes = head_meshes(recon, texture, parts)
         centre, radius = centre_radius(recon)
         for col, view in enumerate(("front", "left", "oblique")):
             plotter.subplot(0, col)
@@ -107,8 +108,9 @@ def render_face(recon: Mesh, texture: tuple[np.ndarray, np.ndarray, np.ndarray],
 
 
 def face_picture(folder: Path, recon: Mesh, record: dict) -> tuple[bytes | None, str]:
-    """The head in the colours and with the eyes its reconstruction folder keeps (``reconstruction_texture.png``,
-    ``eyes.ply``), with a note on them; (None, "") for a folder made before colours were written."""
+    """The head in the colours and with the eyes and the mouth's inside its reconstruction folder keeps
+    (``reconstruction_texture.png``, ``eyes.ply``, ``mouth.ply``), with a note on them; (None, "") for a folder
+    made before colours were written."""
     tex_path = folder / "reconstruction_texture.png"
     if not tex_path.is_file():
         return None, ""
@@ -118,10 +120,14 @@ def face_picture(folder: Path, recon: Mesh, record: dict) -> tuple[bytes | None,
     image = np.asarray(Image.open(tex_path).convert("RGB"))
     eyes_ply = folder / "eyes.ply"
     eyes = [(read_ply(eyes_ply), read_ply_colours(eyes_ply))] if eyes_ply.is_file() else []
+    mouth_ply = folder / "mouth.ply"
+    mouth = [(read_ply(mouth_ply), read_ply_colours(mouth_ply))] if mouth_ply.is_file() else []
     note = (f"{record.get('outputs', {}).get('reconstruction_texture.png', 'colours of the reconstruction')}; "
             + (f"eyes: {record['outputs']['eyes.ply']}" if eyes and "eyes.ply" in record.get("outputs", {})
-               else "no eyes"))  # fmt: skip
-    return render_face(recon, (texture_uv(template), template.face_uv, image), eyes), _e(note)
+               else "no eyes")
+            + (f"; mouth: {record['outputs']['mouth.ply']}" if mouth and "mouth.ply" in record.get("outputs", {})
+               else ""))  # fmt: skip
+    return render_face(recon, (texture_uv(template), template.face_uv, image), eyes + mouth), _e(note)
 
 
 def render_superimposition(recon: Mesh, truth_skin: Mesh, skull: Mesh, window_size=(960, 520)) -> bytes:

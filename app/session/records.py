@@ -19,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 from facerecon.fitting.autolandmarks import Detection
-from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, texture, texture_uv
+from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, hsv_rgb, texture, texture_uv
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
 from facerecon.fitting.expressions import (
     PRESETS,
@@ -33,6 +33,7 @@ from facerecon.fitting.expressions import (
 )
 from facerecon.fitting.eyes import EYE_RADIUS_MM, Eye, lid_edges, place_eyes, with_sockets
 from facerecon.fitting.landmarks import LandmarkSet, write_markups
+from facerecon.fitting.mouth import cavity, mouth_edge
 from facerecon.fitting.reconstruct import depth_uncertainty, fitted_map
 from facerecon.fitting.skull_atlas import load_atlas
 from facerecon.fitting.skull_parts import condyles, mandible_faces
@@ -72,7 +73,7 @@ RESULT_SETS = (
     ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", "reconstruction.ply", "reconstruction.obj",
                              "skin_targets.mrk.json", "preview.png", WARP_STATE, *EXPRESSION_FILES, EXPRESSIONS_RECORD,
                              "reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png", "eyes.ply",
-                             "reconstruction.json")),
+                             "mouth.ply", "reconstruction.json")),
     ("metrics.json", EVALUATE_FILES),
 )  # fmt: skip
 
@@ -494,7 +495,8 @@ def _png_text(text: dict[str, str]):
 
 @dataclass
 class Look:
-    """How the fitted head looks: its colours, the texture they make on the template's UVs, and the eyes."""
+    """How the fitted head looks: its colours, the texture they make on the template's UVs, the eyes and the
+    mouth's inside."""
 
     colours: Colours
     image: np.ndarray  # (H, W, 3) uint8, for texture_uv
@@ -502,6 +504,8 @@ class Look:
     eye_notes: list[str]
     left: np.ndarray  # the head's left (unit, LPS): which way the eyes' inner corners lie
     lid_edges: list[np.ndarray]  # the template's eye openings (:func:`.eyes.lid_edges`), where the sockets start
+    anterior: np.ndarray  # the head's forward (unit, LPS): which way the mouth's inside lies behind the lips
+    mouth_edge: np.ndarray | None  # the template's mouth opening (:func:`.mouth.mouth_edge`)
 
 
 def head_look(case: Case, colours: Colours | None = None) -> Look:
@@ -513,7 +517,8 @@ def head_look(case: Case, colours: Colours | None = None) -> Look:
                              colours.iris)  # fmt: skip
     template = case.template
     return Look(colours, texture(template, colours), eyes, notes, frame["left"],
-                lid_edges(template.mesh.faces, template.region_mask("eyelids")))
+                lid_edges(template.mesh.faces, template.region_mask("eyelids")), frame["anterior"],
+                mouth_edge(template.mesh.faces, template.region_mask("lips")))
 
 
 def eye_sockets(look: Look, vertices: np.ndarray) -> list[Eye]:
@@ -522,11 +527,27 @@ def eye_sockets(look: Look, vertices: np.ndarray) -> list[Eye]:
     return with_sockets(look.eyes, vertices, look.lid_edges, look.left)
 
 
+def mouth_inside(look: Look, vertices: np.ndarray) -> tuple[Mesh, np.ndarray] | None:
+    """The mouth's inside behind the lips of the head as `vertices` (template order) has it, with its colours
+    (:func:`.mouth.cavity`, the rim in the look's lip colour); None for a template without a mouth opening."""
+    if look.mouth_edge is None:
+        return None
+    return cavity(vertices[look.mouth_edge], look.anterior, hsv_rgb(look.colours.lips))
+
+
+def head_parts(look: Look, vertices: np.ndarray) -> list[tuple[Mesh, np.ndarray]]:
+    """What the pictures show with the skin of the head as `vertices` has it: the eyes with their sockets and the
+    mouth's inside, each (mesh, RGB per vertex)."""
+    mouth = mouth_inside(look, vertices)
+    return [(e.mesh, e.colours) for e in eye_sockets(look, vertices)] + ([mouth] if mouth else [])
+
+
 def write_textured(poser: Poser, template, look: Look, out: Path, comments: list[str]) -> dict[str, str]:
     """The head in colour: ``reconstruction_texture.png`` (skin, lips, brows on the template's UVs) with
-    ``reconstruction.mtl`` for the OBJ, the eyeballs in the skull's orbits (``eyes.ply``, :mod:`.eyes`), and
-    ``reconstruction.glb`` (the textured head, node "skin", every expression preset but neutral as a named morph
-    target, posed by `poser` as :func:`write_expressions` does; nodes "eye_L", "eye_R")."""
+    ``reconstruction.mtl`` for the OBJ, the eyeballs in the skull's orbits (``eyes.ply``, :mod:`.eyes`), the
+    mouth's inside (``mouth.ply``, :mod:`.mouth`), and ``reconstruction.glb`` (the textured head, node "skin",
+    every expression preset but neutral as a named morph target, posed by `poser` as :func:`write_expressions`
+    does, the mouth's inside its second primitive; nodes "eye_L", "eye_R")."""
     colours, eyes, notes = look.colours, look.eyes, look.eye_notes
     mesh, ex = poser.head, poser.ex
     png = io.BytesIO()
@@ -545,7 +566,18 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
     eyes = eye_sockets(look, shown)
     moved = {n: eye_sockets(look, v) for n, v in posed.items()}
     eye_targets = [{n: m[k].mesh.vertices - e.mesh.vertices for n, m in moved.items()} for k, e in enumerate(eyes)]
+    # The mouth's inside opens with the lips: its targets are each preset's cavity behind that preset's lips.
+    mouth = mouth_inside(look, shown)
     files: dict[str, str] = {}
+    parts = []
+    if mouth is not None:
+        write_ply(mouth[0], out / "mouth.ply", comments=[*comments, "the mouth's inside behind the lips"],
+                  vertex_colors=mouth[1])  # fmt: skip
+        files["mouth.ply"] = ("the mouth's inside behind the neutral head's lips (a cavity, no teeth), LPS mm, "
+                              "vertex colours")  # fmt: skip
+        parts.append(GltfMesh("mouth", mouth[0], colour=(1.0, 1.0, 1.0), vertex_colours=mouth[1],
+                              targets={n: mouth_inside(look, v)[0].vertices - mouth[0].vertices
+                                       for n, v in posed.items()}))  # fmt: skip
     if eyes:
         offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
         both = Mesh(np.vstack([e.mesh.vertices for e in eyes]),
@@ -558,7 +590,7 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
     gl_eyes = [GltfMesh(f"eye_{e.side}", e.mesh, colour=(1.0, 1.0, 1.0), vertex_colours=e.colours, targets=t)
                for e, t in zip(eyes, eye_targets, strict=True)]  # fmt: skip
     skin = GltfMesh("skin", Mesh(shown, mesh.faces), texture_uv(template), template.face_uv, png.getvalue(),
-                    targets=targets)
+                    targets=targets, parts=parts)
     write_glb(out / "reconstruction.glb", [skin, *gl_eyes],
               centre=mesh.vertices.mean(0),
               extras={"comments": comments, "frame": "glTF: +Y = superior, +Z = anterior, metres, about the head's "
@@ -569,11 +601,14 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
                       "morph_targets": "the expression presets, posed as reconstruction_NAME.ply is (the fit's "
                       "Jacobian, the jaw about this skull's hinge, the neck still, the lids on the eyes, the skin out "
                       "of the bone), relative to the neutral skin",
+                      "mouth": "the skin mesh's second primitive: the mouth's inside behind the lips (no teeth)"
+                      if parts else "none (the template has no mouth opening)",
                       "eyes": {e.side: {"centre_lps_mm": e.centre.round(2).tolist(),
                                         "corneal_apex_lps_mm": e.apex.round(2).tolist()} for e in eyes},
                       "eye_notes": notes})  # fmt: skip
     return {**files, "reconstruction.glb": "the textured head for viewers (glTF 2.0 binary: skin with the presets as "
-            "morph targets, " + ("eyes" if eyes else "no eyes") + ")",
+            "morph targets" + (" and the mouth's inside" if parts else "") + ", " + ("eyes" if eyes else "no eyes")
+            + ")",
             "reconstruction.mtl": "the OBJ's material", "reconstruction_texture.png": "skin, lip and brow colours "
             "on the template's UVs (HSV " + "; ".join(f"{k} {v}" for k, v in dataclasses.asdict(colours).items())
             + ")"}  # fmt: skip

@@ -138,15 +138,16 @@ def test_expressions_are_written_beside_the_head_and_pose_makes_them_again(cli_r
 
 
 def test_the_textured_head_opens_in_other_readers(cli_run):
-    """reconstruction.glb (glTF 2.0 binary) loads in trimesh with three meshes — the textured skin with the
-    expression presets as named morph targets, and the eyes with their sockets, which follow the same targets —;
-    the OBJ names its material, which names the texture PNG."""
+    """reconstruction.glb (glTF 2.0 binary) holds three meshes — the textured skin with the expression presets as
+    named morph targets (the mouth's inside its second primitive, opening with them), and the eyes with their
+    sockets, which follow the same targets — and loads in trimesh (which makes each primitive a geometry); the
+    OBJ names its material, which names the texture PNG."""
     import pygltflib
     import trimesh
 
     out, record = cli_run
     scene = trimesh.load(out / "reconstruction.glb")
-    assert list(scene.geometry) == ["skin", "eye_L", "eye_R"]
+    assert list(scene.geometry) == ["skin", "skin_1", "eye_L", "eye_R"]  # skin_1: the mouth's inside
     # Sclera, iris and pupil as vertex colours (glTF COLOR_0; trimesh keeps them beside the PBR material).
     colours = scene.geometry["eye_L"].visual.vertex_attributes["color"]
     assert colours.min() < 0.05 and colours.max() > 0.9
@@ -158,6 +159,13 @@ def test_the_textured_head_opens_in_other_readers(cli_run):
     mesh = gl.meshes[0]
     assert mesh.extras["targetNames"] == ["smile", "worried", "sad", "surprise", "anger", "disgust"]
     assert len(mesh.primitives[0].targets) == 6 and mesh.weights == [0.0] * 6
+    assert [m.name for m in gl.meshes] == ["skin", "eye_L", "eye_R"] and [n.name for n in gl.nodes] == [
+        "skin", "eye_L", "eye_R"]
+    # The mouth's inside: dark vertex colours, and its surprise target opens it with the jaw (centimetres).
+    assert gl.materials[mesh.primitives[1].material].name == "mouth" and len(mesh.primitives[1].targets) == 6
+    assert scene.geometry["skin_1"].visual.vertex_attributes["color"][:, :3].min() < 0.1
+    surprise = gl.accessors[mesh.primitives[1].targets[3]["POSITION"]]
+    assert max(abs(x) for x in surprise.min + surprise.max) > 5e-3  # metres
     # The eyes carry the same targets: their sockets follow the lids' edges (surprise opens them by mm).
     for eye in gl.meshes[1:]:
         assert eye.extras["targetNames"] == mesh.extras["targetNames"]
@@ -167,7 +175,7 @@ def test_the_textured_head_opens_in_other_readers(cli_run):
     obj = (out / "reconstruction.obj").read_text().splitlines()
     assert "mtllib reconstruction.mtl" in obj[:10] and "usemtl skin" in obj[:10]
     assert "map_Kd reconstruction_texture.png" in (out / "reconstruction.mtl").read_text()
-    assert {"reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png", "eyes.ply"} <= set(
+    assert {"reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png", "eyes.ply", "mouth.ply"} <= set(
         record["outputs"])
 
 

@@ -339,6 +339,56 @@ def test_the_eye_openings_show_the_eye_and_its_socket_not_the_inside_of_the_head
                 assert hole.mean() < 0.01 and (rim < 1.5).all(), (eye.side, hole.mean(), rim)
 
 
+@pytest.mark.parametrize("name", ["surprise", "disgust"])
+def test_an_open_mouth_shows_its_inside_not_the_inside_of_the_head(poser_parts, expressions, template, name):
+    """With the lips apart (surprise's jaw drop, disgust's raised upper lip) on the sample's fitted head, looking
+    straight at the mouth (rays 0.5 mm apart through the outline of the lips' inner edge, seen from the front):
+    without the mouth's inside 48 % / 55 % of them see the inside of the back of the head (the rest meet the
+    lips' front, which overhangs the edge); with it none. The cavity starts on the lips' edge (no gap), is seen
+    only through that outline, and lies inside the head with its openings closed (nothing of it shows through
+    the cheeks or the chin)."""
+    import trimesh
+
+    from facerecon.fitting.geometry import RayCaster, open_loops
+    from facerecon.fitting.mouth import MOUTH_RINGS, cavity, mouth_edge
+    from facerecon.volume.mesh import Mesh
+
+    result = poser_parts[0]
+    frame = {k: np.asarray(v) for k, v in result.extra["head_frame"].items()}
+    head = Mesh(_poser(poser_parts, expressions, template, guard=False).pose(expressions.shape_weights(name)).vertices,
+                result.mesh.faces)  # fmt: skip
+    edge = mouth_edge(head.faces, template.region_mask("lips"))
+    assert edge is not None and len(edge) > 40
+    inside, rgb = cavity(head.vertices[edge], frame["anterior"], (0.7, 0.3, 0.3))
+    np.testing.assert_array_equal(inside.vertices[: len(edge)], head.vertices[edge])
+    assert rgb[len(edge) * (MOUTH_RINGS // 2 + 1):].max() < 40  # dark towards the throat
+    a, u, v = frame["anterior"], frame["left"], frame["superior"]
+    centre = head.vertices[edge].mean(0)
+    ring = np.column_stack([(head.vertices[edge] - centre) @ u, (head.vertices[edge] - centre) @ v])
+    grid = np.stack(np.meshgrid(np.arange(-30.0, 30.0, 0.5), np.arange(-25.0, 25.0, 0.5)), -1).reshape(-1, 2)
+    through = _in_polygon(grid, ring)
+    assert through.sum() > 100, through.sum()  # the lips stand apart: at least 25 mm² of opening
+    origins = centre + 80.0 * a + grid[:, :1] * u + grid[:, 1:] * v
+    ahead = np.tile(-a, (len(origins), 1))
+    seen_head = RayCaster(head).first_hit(origins, ahead)
+    seen_mouth = RayCaster(inside).first_hit(origins, ahead)
+    back = head.face_normals()[np.maximum(seen_head.triangle, 0)] @ -a > 0  # the back of a skin triangle
+    head_first = seen_head.hit & (~seen_mouth.hit | (seen_head.distance < seen_mouth.distance))
+    assert (seen_head.hit & back)[through].mean() > 0.25  # without the mouth (measured 0.48, 0.55)
+    assert not (head_first & back)[through].any()
+    # Nothing of the cavity is seen from the front but through the opening.
+    assert not (seen_mouth.hit & ~head_first & ~through).any()
+    # The cavity behind the first ring lies in the head closed over its openings (the neck, the eyes, the mouth).
+    closed = [head.faces]
+    vertices = [head.vertices]
+    for loop in open_loops(head.faces, np.ones(len(head.vertices))):
+        n = sum(len(x) for x in vertices)
+        vertices.append(head.vertices[loop].mean(0)[None])
+        closed.append(np.column_stack([loop, np.roll(loop, -1), np.full(len(loop), n)]))
+    shut = trimesh.Trimesh(np.vstack(vertices), np.vstack(closed), process=False)
+    assert shut.contains(inside.vertices[2 * len(edge):]).all()
+
+
 def _in_polygon(points: np.ndarray, ring: np.ndarray) -> np.ndarray:
     """Even-odd rule: which 2-D `points` lie inside the closed polygon `ring` (K, 2)."""
     x, y = points[:, :1], points[:, 1:]
