@@ -2,8 +2,9 @@
 
 A forensic artist presenting a face sets its colours from other evidence (a witness, hair found with the remains)
 or leaves them neutral. Each colour is given as hue (degrees), saturation and value (0-1); the template's lip and
-eyebrow regions get theirs, everything else the skin's, and the regions' edges fade out over EDGE_BLUR_TEXELS so
-that no seam shows. The texture is laid on the template's own texture coordinates, so it fits every fitted head.
+eyebrow regions get theirs, everything else the skin's; each region's outline is smoothed (the triangles' edges
+zig-zag along a row of vertices) and fades out over EDGE_BLUR_TEXELS so that no seam shows. The texture is laid
+on the template's own texture coordinates, so it fits every fitted head.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class Colours:
 
 DEFAULT_COLOURS = Colours()
 TEXTURE_SIZE = 1024  # texels per side
+OUTLINE_SMOOTHING_TEXELS = 8.0  # the outline's smoothing (a Gaussian's SD, ~2 mm at the lips)
 EDGE_BLUR_TEXELS = 4.0  # the Gaussian's SD at TEXTURE_SIZE (~1 mm of skin at the lips, 0.24 mm per texel there)
 
 
@@ -85,8 +87,12 @@ def texture(template: Template, colours: Colours = DEFAULT_COLOURS, size: int = 
             mask[rr, cc] = 1.0
     out = np.broadcast_to(hsv_rgb(colours.skin), (*shape, 3)).copy()
     for name, hsv in (("lips", colours.lips), ("eyebrows", colours.brows)):
-        # Twice the blurred mask: the region keeps its own colour up to its edge, and fades out beyond it.
-        blurred = ndimage.gaussian_filter(masks[name], EDGE_BLUR_TEXELS * size / TEXTURE_SIZE)
+        # The region's outline follows the triangles' edges, which zig-zag where a row of the template's vertices
+        # bounds it (the lower lip's border): the outline is smoothed first (blurred and cut at one half, which
+        # takes out wiggles narrower than about the blur), then twice the blurred mask: the region keeps its own
+        # colour up to its edge, and fades out beyond it.
+        outline = ndimage.gaussian_filter(masks[name], OUTLINE_SMOOTHING_TEXELS * size / TEXTURE_SIZE) >= 0.5
+        blurred = ndimage.gaussian_filter(outline.astype(np.float64), EDGE_BLUR_TEXELS * size / TEXTURE_SIZE)
         w = np.clip(2.0 * blurred, 0.0, 1.0)[..., None]
         out = out * (1.0 - w) + hsv_rgb(hsv) * w
     return np.round(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)

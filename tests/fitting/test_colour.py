@@ -44,3 +44,22 @@ def test_colour_options_are_checked():
         parse_hsv("360,0.5,0.5", "--lip-color")
     with pytest.raises(ColourError, match="--brow-color: expected HUE,SATURATION,VALUE"):
         parse_hsv("brown", "--brow-color")
+
+
+def test_the_lips_outline_runs_smoothly_across_the_template_s_vertex_rows(template):
+    """The lower lip's border in the texture follows no zig-zag of the triangles along the row of vertices that
+    bounds the template's lip region (it showed as scallops under the lower lip): across the middle three fifths
+    of the lip, the lowest lip-coloured texel of each column stays within 0.7 texels (rms) of its 25-column
+    running mean (measured 0.42; the triangles' own outline, before it was smoothed, 1.16)."""
+    from scipy import ndimage
+
+    colours = Colours(skin=(30.0, 0.3, 0.8), lips=(0.0, 0.8, 0.6), brows=(240.0, 0.5, 0.2))
+    image = texture(template, colours, size=1024).astype(float)
+    lip = np.array(colorsys.hsv_to_rgb(0.0, 0.8, 0.6)) * 255
+    labels, n = ndimage.label(np.linalg.norm(image - lip, axis=2) < 40)
+    rows, cols = np.nonzero(labels == 1 + np.argmax(ndimage.sum(labels > 0, labels, range(1, n + 1))))
+    columns = np.arange(cols.min() + 20, cols.max() - 20)
+    lowest = np.array([rows[cols == c].max() for c in columns], float)
+    middle = slice(len(lowest) // 5, 4 * len(lowest) // 5)
+    off = (lowest - ndimage.uniform_filter1d(lowest, 25))[middle]
+    assert np.sqrt(np.mean(off**2)) < 0.7
