@@ -76,11 +76,12 @@ PUSH_RINGS = 20
 PUSH_DECAY = 0.95
 PUSH_DEPTH_MM = 2.0
 PUSH_ROUNDS = 3
-#: Motion that would drive skin deeper than PUSH_DEPTH_MM - CLEARANCE_MM into the bone keeps this share a round,
-#: at most this often (Poser._hold_back).
-HOLD_STEP, HOLD_ROUNDS = 0.5, 8
+#: Motion that would drive skin deeper than PUSH_DEPTH_MM - CLEARANCE_MM into the bone keeps the share that stops
+#: short of it, found to 1/2**HOLD_BISECTIONS, in at most HOLD_ROUNDS rounds (Poser._hold_back).
+HOLD_BISECTIONS, HOLD_ROUNDS = 6, 8
 #: Skin kept this far outside the bone in every expression (pushed out along the bone's normal where it is not).
 CLEARANCE_MM = 0.5
+ON_BONE_MM = 0.02  # nearer than this to the bone, a point is pushed along the bone's normal
 #: The eyelids rest on the eyeballs: lid skin within half of LID_REACH_MM of a globe's front is set LID_MM off its
 #: surface (the lid's thickness over the tear film), no skin lies inside a globe, and the skin around follows over
 #: LID_RINGS rings (each LID_DECAY of the last).
@@ -275,8 +276,11 @@ class BoneGuard:
     def signed(self, points: np.ndarray, jaw_angle: float = 0.0, *,
                normals_within_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """Per point, the signed distance to the skull posed with the jaw at `jaw_angle` (radians; < 0 inside the
-        bone) and, where that is under `normals_within_mm`, the outward unit normal of the bone there (N, 3;
-        zero elsewhere)."""
+        bone) and, where that is under `normals_within_mm`, the outward unit direction there (N, 3; zero
+        elsewhere): away from the bone's nearest point, or the bone's smoothed normal within ON_BONE_MM of it and
+        where, inside, the nearest point lies against that normal. (The smoothed normal alone, over 3 mm, misses
+        the way out between teeth: a push along it left half the points of the sample's smiling mouth corners
+        short of the clearance.)"""
         points = np.atleast_2d(points)
         turned = self.hinge is not None and bool(jaw_angle)
         at = {"cranium": points, "mandible": self.hinge.rotate(points, -jaw_angle) if turned else points}
@@ -289,14 +293,25 @@ class BoneGuard:
             # The nearer part answers (at its own pose's point): the other's bone is elsewhere.
             mine = np.all([dist[k] <= dist[o] for o in found if o != k], axis=0) if len(found) > 1 else True
             if self.volume is not None and self.bone_level is not None:
-                s = ct_signed(self.volume, self.bone_level, at[k], dist[k])
+                # The CT's bone farther than PUSH_DEPTH_MM off the skull's surface counts only where the surface
+                # has the point inside too: a dense voxel millimetres outside the skull is not its bone (on
+                # rt-head-chus082 one at the nose, ~400 HU 4 mm off the nasal bone, flipped sign as the skin
+                # moved by hundredths of a millimetre).
+                ct = ct_signed(self.volume, self.bone_level, at[k], dist[k])
+                s = np.where((ct < 0) & (s > 0) & (dist[k] > PUSH_DEPTH_MM), dist[k], ct)
             take = mine & (s < out)
             out[take], part[take], closest[take] = s[take], k, nearest[take]
         normal = np.zeros((len(points), 3))
         for k in self.closest:
             near = (part == k) & (out < normals_within_mm)
             if near.any():
+                # Away from the bone's nearest point (outwards), which a push along it reaches at once; the bone's
+                # smoothed normal where the point all but lies on the bone, or where, inside it, the nearest point
+                # lies against that normal (a thin plate's other side).
                 n = smoothed_normals(self.parts[k], closest[near], radius_mm=3.0)
+                off = (at[k][near] - closest[near]) / out[near][:, None]
+                off_bone = (np.abs(out[near]) > ON_BONE_MM) & ((out[near] > 0) | (np.einsum("ij,ij->i", off, n) > 0))
+                n[off_bone] = off[off_bone] / np.linalg.norm(off[off_bone], axis=1)[:, None]
                 normal[near] = self.hinge.rotate(n + self.hinge.centre, jaw_angle) - self.hinge.centre \
                     if k == "mandible" and turned else n
         return out, normal
@@ -446,26 +461,36 @@ class Poser:
     def _hold_back(self, x: np.ndarray, motion: np.ndarray, jaw_angle: float) -> tuple[np.ndarray, dict[str, Any]]:
         """The motion, held back where it would drive skin more than PUSH_DEPTH_MM (less the clearance, a margin
         for the push) into the bone (a captured mouth corner driven through the teeth of a skull it was not
-        captured on): bone stops it there. Such vertices keep HOLD_STEP of their motion, fading over the rings
-        around them, and again, until none goes that deep (at most HOLD_ROUNDS times); the shallower rest is pushed
-        out by :meth:`_clear` (whose `before_clearance` is then what the holding left). Where the neutral head
+        captured on): bone stops it there. Each such vertex keeps the largest share of its motion that stops
+        short of that depth (found by bisection, to 1/2**HOLD_BISECTIONS), the cut fading over the rings around
+        it, and again for what the fading drove in, at most HOLD_ROUNDS times; the shallower rest is pushed out
+        by :meth:`_clear` (whose `before_clearance` is then what the holding left). Where the neutral head
         itself lies that deep the motion is not to blame and is left alone."""
         if self._neutral_signed is None:
             self._neutral_signed = self.guard.signed(x)[0]
+        # No deeper than that, nor (where the neutral head lies deeper, up to PUSH_DEPTH_MM) than the neutral head.
+        limit = np.minimum(CLEARANCE_MM - PUSH_DEPTH_MM, self._neutral_signed)
         keep = np.ones(len(x))
         held = np.zeros(len(x), bool)
         for _ in range(HOLD_ROUNDS):
             s, _ = self.guard.signed(x + keep[:, None] * motion, jaw_angle)
-            deep = (s < CLEARANCE_MM - PUSH_DEPTH_MM) & (self._neutral_signed > -PUSH_DEPTH_MM) & ~self.neck
-            if not deep.any():
+            deep = np.flatnonzero((s < limit - 1e-6) & (self._neutral_signed > -PUSH_DEPTH_MM) & ~self.neck)
+            if not len(deep):
                 break
-            held |= deep
-            cut = np.where(deep, 1.0 - HOLD_STEP, 0.0)[:, None]
+            held[deep] = True
+            # Between none of its motion (the neutral head, not that deep) and what it keeps now.
+            lo, hi = np.zeros(len(deep)), keep[deep].copy()
+            for _ in range(HOLD_BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                ok = self.guard.signed(x[deep] + mid[:, None] * motion[deep], jaw_angle)[0] >= limit[deep]
+                lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+            cut = np.zeros((len(x), 1))
+            cut[deep, 0] = 1.0 - lo / keep[deep]
             keep *= 1.0 - _spread(self.mean, cut, deep, PUSH_RINGS, PUSH_DECAY)[:, 0]
         return keep[:, None] * motion, {"vertices": int(held.sum()), "least_share_kept": round(float(keep.min()), 3),
                                         "rule": f"motion driving skin over {PUSH_DEPTH_MM - CLEARANCE_MM:g} mm "
-                                                f"into the bone is held back there (x {HOLD_STEP:g} a round, "
-                                                f"fading over {PUSH_RINGS} rings)"}  # fmt: skip
+                                                f"into the bone keeps the largest share that stops short of it, "
+                                                f"the cut fading over {PUSH_RINGS} rings"}  # fmt: skip
 
     def _clear(self, posed: np.ndarray, jaw_angle: float) -> tuple[np.ndarray, dict[str, Any]]:
         before = None
@@ -475,7 +500,7 @@ class Poser:
             s, n = self.guard.signed(posed, jaw_angle)
             close = (s < CLEARANCE_MM) & (s > -PUSH_DEPTH_MM) & ~self.neck
             if before is None:
-                before, s_start = self._inside(s), s
+                before = self._inside(s)
             if not close.any():
                 break
             pushed |= close
@@ -483,10 +508,10 @@ class Poser:
             push[close] = (CLEARANCE_MM - s[close])[:, None] * n[close]
             posed = posed + _spread(self.mean, push, close, PUSH_RINGS, PUSH_DECAY) * ~self.neck[:, None]
         # What the rounds left inside (a vertex its neighbours' spread pulls back in, if need be deeper than
-        # PUSH_DEPTH_MM) goes out on its own.
+        # PUSH_DEPTH_MM) goes out on its own; one deeper than that all along stays (the rounds never pushed it).
         for _ in range(PUSH_ROUNDS):
             s, n = self.guard.signed(posed, jaw_angle)
-            last = (s < 0.0) & ((s > -PUSH_DEPTH_MM) | (s < s_start)) & ~self.neck
+            last = (s < 0.0) & ((s > -PUSH_DEPTH_MM) | pushed) & ~self.neck
             if not last.any():
                 break
             pushed |= last

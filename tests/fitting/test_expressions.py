@@ -226,10 +226,16 @@ def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, templat
     their neighbours' spread, before what the rounds leave was pushed out on its own)."""
     poser = _poser(poser_parts, expressions, template)
     for name in PRESETS:
-        bone = poser.pose(expressions.shape_weights(name)).info["bone"]
+        posed = poser.pose(expressions.shape_weights(name))
+        bone = posed.info["bone"]
         assert bone["vertices_inside_bone"] == 0, (name, bone)
         cleared = bone["before_clearance"]["vertices_inside_bone"] - bone["vertices_inside_bone"]
         assert bone["vertices_pushed"] >= cleared, bone
+        # The bone moves the skin no more than it needs: no vertex ends over 4 mm from where the expression put
+        # it (measured at most 3.7 mm, the smile; holding a vertex back by half its motion a round had held the
+        # middle of disgust's raised upper lip 10 mm below its neighbours, a spike).
+        free = poser.pose(expressions.shape_weights(name), clear_bone=False).vertices
+        assert np.linalg.norm(posed.vertices - free, axis=1).max() < 4.0, name
     # The guard's own test: a point pushed 5 mm into the vault is inside, 5 mm out of it is outside.
     _, _, _, guard = poser_parts
     vertex = _nearest(template, "g")
@@ -238,6 +244,31 @@ def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, templat
                                                                          - poser.head.vertices[vertex], axis=1))]
     s, _ = guard.signed(np.array([skull_g - 3.0 * n, skull_g + 5.0 * n]))
     assert s[0] < 0 < s[1], s
+
+
+def test_dense_ct_off_the_skull_is_not_its_bone():
+    """The guard's inside test is the CT's near the skull's surface, but CT as dense as bone more than
+    PUSH_DEPTH_MM outside the skull's surface is not the skull's bone (rt-head-chus082's bite block between the
+    teeth, ~450 HU 5-7 mm off the maxilla, had held its smile's upper lip back at 44 vertices): a point there
+    is outside; a point as deep inside the skull is inside, and the CT decides within PUSH_DEPTH_MM of it."""
+    from facerecon.fitting.expressions import PUSH_DEPTH_MM
+    from facerecon.volume.model import Volume
+    from facerecon.volume.surfaces import isosurface, orient_outward
+
+    # A ball of bone of radius 30 mm, and a dense lump 5 mm outside it (not part of the skull's surface).
+    z, y, x = np.mgrid[-50:51, -50:51, -50:51].astype(float)
+    hu = np.where(x**2 + y**2 + z**2 <= 30.0**2, 1000.0, -100.0)
+    lump = (x - 35.0) ** 2 + y**2 + z**2 <= 3.0**2
+    volume = Volume(np.where(lump, 1000.0, hu).astype(np.float32), spacing=(1.0, 1.0, 1.0),
+                    origin=(-50.0, -50.0, -50.0))  # fmt: skip
+    ball = Volume(hu.astype(np.float32), spacing=(1.0, 1.0, 1.0), origin=(-50.0, -50.0, -50.0))
+    skull = orient_outward(isosurface(ball, 400.0), ball)
+    guard = BoneGuard(skull, np.zeros(len(skull.faces), bool), None, volume=volume, bone_level=400.0)
+    s, _ = guard.signed(np.array([[35.0, 0.0, 0.0], [25.0, 0.0, 0.0], [31.0, 0.0, 0.0], [29.0, 0.0, 0.0]]))
+    # The ball's surface lies at ~30.5 mm (the 400 HU level between its last voxel and the next).
+    assert s[0] > PUSH_DEPTH_MM  # in the lump, ~4.5 mm off the surface: outside
+    assert s[1] < -PUSH_DEPTH_MM  # as deep inside the ball: inside
+    assert s[2] > 0 > s[3]
 
 
 def test_motion_the_bone_stops_is_held_back(poser_parts, expressions, template):
