@@ -25,6 +25,7 @@ from facerecon.session.folder import is_case_folder
 from facerecon.session.provenance import sha256_file
 from facerecon.session.records import described_landmarks
 from facerecon.session.steps import StepError
+from facerecon.volume.mesh import Mesh
 from facerecon.volume.sample import MeshSections
 
 
@@ -72,6 +73,7 @@ class CaseController(QObject):
         self.expression: dict[str, float] = {}
         self.posed = None
         self._poser: tuple[tuple, object] | None = None  # ((the fit, the registration) it is for, its Poser)
+        self._look: tuple[object, records.Look] | None = None  # (the fit it is for, its eyes and mouth opening)
         # Connected first, so the views see the new fit already posed (live refits skip the bone guard: ~0.6 s).
         self.reconstructionChanged.connect(lambda: self._repose(clear_bone=False))
 
@@ -411,6 +413,17 @@ class CaseController(QObject):
             self.posed = None
         elif self.expression:
             self.posed = self.poser().pose(self.expression, clear_bone=clear_bone)
+
+    def face_parts(self) -> list[tuple[Mesh, np.ndarray]]:
+        """The eyes (with their sockets) and the mouth's inside of the head as shown (:func:`.records.head_parts`:
+        the sockets follow the lids, the mouth opens with the lips), each (mesh, RGB per vertex); none before a
+        fit. The eyes are placed once per fit."""
+        r = self.case.reconstruction
+        if r is None:
+            return []
+        if self._look is None or self._look[0] is not r:
+            self._look = (r, records.head_look(self.case, with_texture=False))
+        return records.head_parts(self._look[1], self.shown_head())
 
     def shown_head(self) -> np.ndarray | None:
         """The fitted head's vertices as shown: posed with the expression, if one is set."""

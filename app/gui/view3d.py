@@ -1,7 +1,8 @@
 """The 3D view (pyvistaqt): the skull, the translucent true skin and the reconstruction (plain or coloured by
-its signed error), landmarks coloured by status and confidence, their depth needles, the crosshair point; a
-click on the skull places the active landmark while placing is on. Rendered on demand only (no timer), and off
-the slice views' path: a slice drag never waits for this view."""
+its signed error; its eyes and the mouth's inside with it, following the expression), landmarks coloured by
+status and confidence, their depth needles, the crosshair point; a click on the skull places the active
+landmark while placing is on. Rendered on demand only (no timer), and off the slice views' path: a slice drag
+never waits for this view."""
 
 from __future__ import annotations
 
@@ -109,8 +110,33 @@ class View3D(QWidget):
                 poly.points = shown
                 poly.point_data["Normals"] = Mesh(shown, r.mesh.faces).vertex_normals()
             self._colour_reconstruction()
+        self._update_face_parts(r is not None)
         self.update_needles(render=False)
         self.update_layers(render=render)
+
+    def _update_face_parts(self, fitted: bool) -> None:
+        """The eyes and the mouth's inside with the head as shown (one actor, with the reconstruction's layer)."""
+        parts = self.ctl.face_parts() if fitted else []
+        if not parts:
+            if "face_parts" in self.actors:
+                self.plotter.remove_actor(self.actors.pop("face_parts"), render=False)
+                self.meshes.pop("face_parts", None)
+            return
+        offsets = np.cumsum([0] + [len(m.vertices) for m, _ in parts])
+        joined = Mesh(np.vstack([m.vertices for m, _ in parts]),
+                      np.vstack([m.faces + offsets[k] for k, (m, _) in enumerate(parts)]))  # fmt: skip
+        poly = self.meshes.get("face_parts")
+        if poly is None or poly.n_points != len(joined.vertices):
+            if "face_parts" in self.actors:
+                self.plotter.remove_actor(self.actors.pop("face_parts"), render=False)
+            poly = to_pyvista(joined)
+            poly.point_data["rgb"] = np.vstack([rgb for _, rgb in parts])
+            self.meshes["face_parts"] = poly
+            self.actors["face_parts"] = self._add(poly, scalars="rgb", rgb=True, smooth_shading=True, specular=0.3,
+                                                  name="face_parts", pickable=False)  # fmt: skip
+        elif not np.array_equal(poly.points, joined.vertices):
+            poly.points = joined.vertices
+            poly.point_data["Normals"] = joined.vertex_normals()
 
     def _colour_reconstruction(self) -> None:
         poly = self.meshes.get("reconstruction")
@@ -177,11 +203,11 @@ class View3D(QWidget):
 
     def update_layers(self, render: bool = True) -> None:
         for name, actor in self.actors.items():
-            layer = {"active": "landmarks", "guides": "landmarks"}.get(name, name)
+            layer = {"active": "landmarks", "guides": "landmarks", "face_parts": "reconstruction"}.get(name, name)
             if layer in self.state.layers:
                 shown, opacity = self.state.layers[layer]
                 actor.SetVisibility(bool(shown))
-                if name in ("skull", "skin", "reconstruction"):
+                if name in ("skull", "skin", "reconstruction", "face_parts"):
                     actor.GetProperty().SetOpacity(opacity)
         self._colour_reconstruction()
         if render:

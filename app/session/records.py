@@ -499,7 +499,7 @@ class Look:
     mouth's inside."""
 
     colours: Colours
-    image: np.ndarray  # (H, W, 3) uint8, for texture_uv
+    image: np.ndarray | None  # (H, W, 3) uint8, for texture_uv; None when only the shapes were asked for
     eyes: list[Eye]
     eye_notes: list[str]
     left: np.ndarray  # the head's left (unit, LPS): which way the eyes' inner corners lie
@@ -508,15 +508,16 @@ class Look:
     mouth_edge: np.ndarray | None  # the template's mouth opening (:func:`.mouth.mouth_edge`)
 
 
-def head_look(case: Case, colours: Colours | None = None) -> Look:
-    """The texture of `colours` (default DEFAULT_COLOURS) and the eyes this case's skull places."""
+def head_look(case: Case, colours: Colours | None = None, *, with_texture: bool = True) -> Look:
+    """The texture of `colours` (default DEFAULT_COLOURS; none without `with_texture`: ~0.8 s) and the eyes
+    this case's skull places."""
     colours = colours or DEFAULT_COLOURS
     result = case.reconstruction
     frame = {k: np.asarray(v, float) for k, v in result.extra["head_frame"].items()}
     eyes, notes = place_eyes(result.skull_landmarks, frame["left"], frame["anterior"], frame["superior"],
                              colours.iris)  # fmt: skip
     template = case.template
-    return Look(colours, texture(template, colours), eyes, notes, frame["left"],
+    return Look(colours, texture(template, colours) if with_texture else None, eyes, notes, frame["left"],
                 lid_edges(template.mesh.faces, template.region_mask("eyelids")), frame["anterior"],
                 mouth_edge(template.mesh.faces, template.region_mask("lips")))
 

@@ -509,7 +509,8 @@ def test_the_face_model_combo_refits_with_and_without_the_prior(window, qtbot):
 def test_the_expression_sliders_move_the_head_in_the_3d_view(window, qtbot, tmp_path):
     """The expression panel: the AU12 slider driven from the keyboard pulls the mouth corners of the head in the
     3D view (>= 3 mm) with the skin kept out of the bone; the surprise preset opens the jaw about the skull's
-    condyles; the posed head saves as a PLY in the fit's vertex order; Neutral gives the fit back."""
+    condyles, the mouth's inside (with the eyes, on the reconstruction's layer) following the lips; the posed
+    head saves as a PLY in the fit's vertex order; Neutral gives the fit back."""
     from facerecon.fitting.template import load_template
     from facerecon.volume.mesh import read_ply
 
@@ -532,6 +533,15 @@ def test_the_expression_sliders_move_the_head_in_the_3d_view(window, qtbot, tmp_
         panel.preset.setCurrentText("surprise")
         assert panel.sliders["AU27"].value() == 40 and panel.sliders["AU12"].value() == 0
         assert "jaw opened" in panel.info.text() and "condyles" in panel.info.text()
+        # The eyes and the mouth's inside come with the head: the cavity starts on the posed head's lip edge.
+        from facerecon.fitting.mouth import mouth_edge
+
+        parts = np.asarray(window.view3d.meshes["face_parts"].points)
+        lips = ctl.posed.vertices[mouth_edge(template.mesh.faces, template.region_mask("lips"))]
+        assert np.abs(parts[:, None] - lips[None]).sum(2).min(0).max() < 1e-3
+        window.state.set_layer("reconstruction", shown=False)
+        assert not window.view3d.actors["face_parts"].GetVisibility()
+        window.state.set_layer("reconstruction", shown=True)
         panel.write(tmp_path / "surprise.ply")
         saved = read_ply(tmp_path / "surprise.ply")
         assert np.array_equal(saved.faces, ctl.case.reconstruction.mesh.faces)
