@@ -199,8 +199,8 @@ def pose(folder: Path, expressions: dict[str, dict[str, float]]) -> dict[str, di
     still there. ``reconstruction_NAME.ply`` and ``expressions.json`` written into the folder. Returns the entries
     written."""
     case, record = case_from_reconstruction_folder(folder)
-    mesh, template = case.reconstruction.mesh, case.template
     warp, linear, aligned, hinge, globes = records.read_warp_state(folder)
+    mesh, template = records.posed_head(folder, case.reconstruction.mesh), case.template
     try:
         steps.extract(case)
     except (FaceReconError, OSError):

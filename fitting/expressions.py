@@ -57,8 +57,9 @@ PRESETS: dict[str, dict[str, float]] = {
     "anger": {"AU4": 1.0, "AU5": 1.0, "AU7": 1.0, "AU24": 1.0},
     "disgust": {"AU9": 1.0, "AU10": 1.0},
 }
-#: Rounds of one-ring averaging of the fit's Jacobians before they carry a shape (:func:`carry`).
-JACOBIAN_SMOOTHING = 10
+#: Rounds of one-ring averaging of the fit's Jacobians before they carry a shape (:func:`carry`): about 2 cm at the
+#: mouth (19 mm rms about a mouth corner of the template).
+JACOBIAN_SMOOTHING = 100
 MAX_WEIGHT = 1.5  # a weight beyond the capture's extent by half is refused: the skin would tear through itself
 #: The shape that opens the jaw (AU26/AU27): posed as a rotation about this skull's condyles (:class:`Poser`).
 JAW_SHAPE = "jawOpen"
@@ -79,7 +80,7 @@ PUSH_ROUNDS = 3
 #: Motion that would drive skin deeper than PUSH_DEPTH_MM - CLEARANCE_MM into the bone keeps the share that stops
 #: short of it, found to 1/2**HOLD_BISECTIONS, in at most HOLD_ROUNDS rounds (Poser._hold_back).
 HOLD_BISECTIONS, HOLD_ROUNDS = 6, 8
-#: Skin kept this far outside the bone in every expression (pushed out along the bone's normal where it is not).
+#: Skin kept this far outside the bone in every expression (pushed out where it is not: BoneGuard.signed's direction).
 CLEARANCE_MM = 0.5
 ON_BONE_MM = 0.02  # nearer than this to the bone, a point is pushed along the bone's normal
 #: The eyelids rest on the eyeballs: lid skin within half of LID_REACH_MM of a globe's front is set LID_MM off its
@@ -190,10 +191,11 @@ def jacobians(warp: ThinPlateWarp, linear: np.ndarray, aligned: np.ndarray,
     (the similarity's scale times rotation, template frame -> CT), then the warp's Jacobian at the `aligned`
     template's vertices (V, 3), the points the warp took to the fitted head. With the mesh's `faces`, the warp's
     Jacobians are averaged over each vertex's neighbourhood (JACOBIAN_SMOOTHING rounds over the one-ring, about
-    1 cm): the warp bends sharply where targets crowd (the lips over the teeth), and a centimetre-long move such
-    as the jaw's drop would be torn by a Jacobian that changes across the lip. A constant Jacobian stays what it
-    is, so an affine fit still carries exactly. Made once per fit, they carry any number of shapes
-    (:func:`carried`)."""
+    2 cm at the mouth): the warp bends sharply where targets crowd (the lips over the teeth), and a centimetre-long
+    move such as the jaw's drop or the smile's would be torn by a Jacobian that changes across the lip (averaged
+    over ~4 mm, as before, the smile turned 374 triangles of the sample's head by over 60°, the capture itself
+    26; over ~2 cm 111). A constant Jacobian stays what it is, so an affine fit still carries exactly. Made once
+    per fit, they carry any number of shapes (:func:`carried`)."""
     jac = warp.jacobian(aligned).reshape(-1, 9)
     if faces is not None:
         mean = _one_ring_mean(faces, len(aligned))
@@ -264,7 +266,9 @@ class BoneGuard:
     The inside test is the CT's, as :func:`~facerecon.fitting.reconstruct.skin_skull_check` asks it
     (:func:`~facerecon.fitting.reconstruct.ct_signed`), made per part: a point is in the cranium's bone where the
     cranium is the nearer part and the CT there is bone; in the mandible's where, turned back by the jaw's angle,
-    it is nearer the mandible and in bone there. Without the CT the sign of the distance to each part decides.
+    it is nearer the mandible and in bone there. More than PUSH_DEPTH_MM off the part's surface the surface must
+    have the point inside too (dense CT there is not this skull's bone: a bite block, a calcified cartilage).
+    Without the CT the sign of the distance to each part decides.
     """
 
     def __init__(self, skull: Mesh, mandible_faces: np.ndarray, hinge: Hinge | None, *, volume: Volume | None = None,
@@ -294,9 +298,9 @@ class BoneGuard:
             mine = np.all([dist[k] <= dist[o] for o in found if o != k], axis=0) if len(found) > 1 else True
             if self.volume is not None and self.bone_level is not None:
                 # The CT's bone farther than PUSH_DEPTH_MM off the skull's surface counts only where the surface
-                # has the point inside too: a dense voxel millimetres outside the skull is not its bone (on
-                # rt-head-chus082 one at the nose, ~400 HU 4 mm off the nasal bone, flipped sign as the skin
-                # moved by hundredths of a millimetre).
+                # has the point inside too: dense CT millimetres outside the skull is not its bone (on
+                # rt-head-chus082 the bite block between the teeth, ~450 HU 5-7 mm off the bone, held the
+                # smile's lips back; a ~400 HU voxel 4 mm off the nasal bone flipped sign as the skin moved).
                 ct = ct_signed(self.volume, self.bone_level, at[k], dist[k])
                 s = np.where((ct < 0) & (s > 0) & (dist[k] > PUSH_DEPTH_MM), dist[k], ct)
             take = mine & (s < out)
@@ -309,7 +313,7 @@ class BoneGuard:
                 # smoothed normal where the point all but lies on the bone, or where, inside it, the nearest point
                 # lies against that normal (a thin plate's other side).
                 n = smoothed_normals(self.parts[k], closest[near], radius_mm=3.0)
-                off = (at[k][near] - closest[near]) / out[near][:, None]
+                off = np.sign(out[near])[:, None] * (at[k][near] - closest[near])
                 off_bone = (np.abs(out[near]) > ON_BONE_MM) & ((out[near] > 0) | (np.einsum("ij,ij->i", off, n) > 0))
                 n[off_bone] = off[off_bone] / np.linalg.norm(off[off_bone], axis=1)[:, None]
                 normal[near] = self.hinge.rotate(n + self.hinge.centre, jaw_angle) - self.hinge.centre \
@@ -474,7 +478,10 @@ class Poser:
         held = np.zeros(len(x), bool)
         for _ in range(HOLD_ROUNDS):
             s, _ = self.guard.signed(x + keep[:, None] * motion, jaw_angle)
-            deep = np.flatnonzero((s < limit - 1e-6) & (self._neutral_signed > -PUSH_DEPTH_MM) & ~self.neck)
+            # (A vertex held back to the neutral head and still that deep is in the jaw's way as the jaw turns:
+            # the push sees to it.)
+            deep = np.flatnonzero((s < limit - 1e-6) & (self._neutral_signed > -PUSH_DEPTH_MM) & ~self.neck
+                                  & (keep > 0.0))  # fmt: skip
             if not len(deep):
                 break
             held[deep] = True

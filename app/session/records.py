@@ -467,7 +467,9 @@ def head_poser(case: Case, mesh: Mesh, maps: np.ndarray, hinge: Hinge | None,
 def write_warp_state(result, out: Path, hinge: Hinge | None = None,
                      globes: list[Globe] | None = None) -> tuple[ThinPlateWarp, np.ndarray]:  # fmt: skip
     """``warp_state.npz``: the fit's last warp (pairs and smoothing) from the aligned template, the similarity's
-    linear part, the jaw's `hinge` (if known) and the eyes' `globes`; returns the warp and the linear part."""
+    linear part, the jaw's `hinge` (if known), the eyes' `globes` and the fitted head's vertices at full
+    precision (``reconstruction.ply`` has them in float32: :func:`posed_head`); returns the warp and the linear
+    part."""
     warp, linear = fitted_map(result)
     smoothing = warp.smoothing if warp.smoothing is not None else np.zeros(len(warp.source))
     buf = io.BytesIO()
@@ -478,9 +480,23 @@ def write_warp_state(result, out: Path, hinge: Hinge | None = None,
                      globe_radii=np.array([g.radius for g in globes]))  # fmt: skip
     np.savez_compressed(buf, pair_names=np.array(result.pair_names), pairs_source=warp.source,
                         pairs_target=warp.target, smoothing=smoothing, linear=linear,
-                        aligned_template=result.aligned_template.vertices, **extra)  # fmt: skip
+                        aligned_template=result.aligned_template.vertices, head_vertices=result.mesh.vertices,
+                        **extra)  # fmt: skip
     atomic_write_bytes(out / WARP_STATE, [buf.getvalue()])
     return warp, linear
+
+
+def posed_head(folder: Path, mesh: Mesh) -> Mesh:
+    """The head `facerecon pose` poses: `mesh` (a folder's ``reconstruction.ply``) at the precision the fit
+    had, from ``warp_state.npz`` where that agrees with it to the PLY's float32 rounding, so that a head posed
+    again is the one ``reconstruct`` posed (the bone check's and the lids' thresholds turn a 1e-4 mm difference
+    into a millimetre at the vertex that crosses them); `mesh` itself otherwise."""
+    with np.load(folder / WARP_STATE, allow_pickle=False) as st:
+        if "head_vertices" in st.files and st["head_vertices"].shape == mesh.vertices.shape:
+            full = st["head_vertices"]
+            if np.abs(full - mesh.vertices).max() <= 1e-3:
+                return Mesh(full, mesh.faces)
+    return mesh
 
 
 def _png_text(text: dict[str, str]):
@@ -651,7 +667,7 @@ def write_expressions(poser: Poser, expressions: dict[str, dict[str, float]], ou
                   comments=[*comments, f"expression {name}: {spec}", f"expressions {ex.version}"],
                   vertex_scalars={"region": template.region.astype(np.float32)})  # fmt: skip
         made[name] = {"file": file, "shape_weights": weights, "expressions_version": ex.version,
-                      "carried": "by the fit's Jacobian (deformation transfer), averaged over ~1 cm",
+                      "carried": "by the fit's Jacobian (deformation transfer), averaged over ~2 cm",
                       "max_moved_mm": round(float(np.linalg.norm(moved, axis=1).max()), 2),
                       **posed.info, "sha256": sha256_file(out / file)}  # fmt: skip
         if "bone" not in posed.info:

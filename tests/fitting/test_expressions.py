@@ -246,6 +246,23 @@ def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, templat
     assert s[0] < 0 < s[1], s
 
 
+def test_a_carried_smile_does_not_tear_the_lips(poser_parts, expressions, template):
+    """The fit's Jacobians vary across the lips (the warp bends where the targets crowd over the teeth); carried
+    by Jacobians averaged over too small a neighbourhood the smile tore the sample's lips: 374 triangles turned by
+    more than 60° against the neutral head (averaged over ~4 mm), where the capture itself turns 26 on the
+    template. Over ~2 cm (JACOBIAN_SMOOTHING) it turns fewer than 150 (measured 111) and the mouth corners still
+    move their ~19 mm."""
+    from facerecon.fitting.reconstruct import folded
+    from facerecon.volume.mesh import Mesh
+
+    poser = _poser(poser_parts, expressions, template)
+    neutral = Mesh(poser.pose({}).vertices, poser.head.faces)
+    smile = Mesh(poser.pose(expressions.shape_weights("smile")).vertices, poser.head.faces)
+    assert folded(neutral, smile).sum() < 150
+    corners = [_nearest(template, n) for n in ("ch_L", "ch_R")]
+    assert (np.linalg.norm(smile.vertices[corners] - neutral.vertices[corners], axis=1) > 15.0).all()
+
+
 def test_dense_ct_off_the_skull_is_not_its_bone():
     """The guard's inside test is the CT's near the skull's surface, but CT as dense as bone more than
     PUSH_DEPTH_MM outside the skull's surface is not the skull's bone (rt-head-chus082's bite block between the
