@@ -175,6 +175,9 @@ def test_the_textured_head_opens_in_other_readers(cli_run):
     obj = (out / "reconstruction.obj").read_text().splitlines()
     assert "mtllib reconstruction.mtl" in obj[:10] and "usemtl skin" in obj[:10]
     assert "map_Kd reconstruction_texture.png" in (out / "reconstruction.mtl").read_text()
+    # A reader follows the OBJ to its material and the texture (trimesh, as Blender's and MeshLab's importers do).
+    textured = trimesh.load(out / "reconstruction.obj", process=False)
+    assert textured.visual.material.image.size == (2048, 1024) and len(textured.visual.uv) == len(textured.vertices)
     assert {"reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png", "eyes.ply", "mouth.ply"} <= set(
         record["outputs"])
 
