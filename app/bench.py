@@ -174,6 +174,45 @@ def bench_reconstruction(repeat: int) -> tuple[dict[str, float], dict[str, float
     return seconds, ratios, info
 
 
+def bench_expressions(repeat: int) -> tuple[dict[str, float], dict[str, float], dict]:
+    """The presets on the sample's fitted head (reference landmarks and guides), as the workstation poses them: a
+    slider moving (no bone check) and released (the skin kept out of the bone), per preset the median of `repeat`
+    after one pose that builds the guard's trees."""
+    from facerecon.fitting.expressions import PRESETS, jacobians
+    from facerecon.fitting.hints import load_guides
+    from facerecon.fitting.landmarks import read_markups
+    from facerecon.fitting.reconstruct import fitted_map
+    from facerecon.resources import resource_path
+    from facerecon.session import Case, records, steps
+
+    sample = resource_path("samples", "vhf")
+    case = Case.open(sample / "vhf_head_1mm.mha")
+    steps.extract(case)
+    steps.register(case)
+    case.set_landmark_set(read_markups(sample / "skull_landmarks.mrk.json"), {"kind": "file"})
+    case.set_guides(load_guides(sample / "guides.json"), {"kind": "file", "path": "", "sha256": ""})
+    r = steps.fit(case)
+    warp, linear = fitted_map(r)
+    t = time.perf_counter()
+    poser = records.head_poser(case, r.mesh, jacobians(warp, linear, r.aligned_template.vertices, r.mesh.faces),
+                               records.case_hinge(case), records.case_globes(case))  # fmt: skip
+    seconds = {"expression_poser_build": time.perf_counter() - t}
+    poser.pose({})  # the guard's trees, once per fit
+    free, guarded, info = {}, {}, {}
+    for name in PRESETS:
+        weights = poser.ex.shape_weights(name)
+        free[name], _ = _median_time(lambda w=weights: poser.pose(w, clear_bone=False), repeat)
+        guarded[name], posed = _median_time(lambda w=weights: poser.pose(w), repeat)
+        bone = posed.info["bone"]
+        info[name] = {"pushed": bone["vertices_pushed"], "held_back": bone["held_back"]["vertices"],
+                      "left_inside": bone["vertices_inside_bone"], "turned_by_push": bone["triangles_turned_by_push"]}
+    seconds["expression_slider_max"] = max(free.values())
+    seconds["expression_release_median"] = statistics.median(guarded.values())
+    seconds["expression_release_max"] = max(guarded.values())
+    ratios = {"expression_release_vs_slider": seconds["expression_release_median"] / statistics.median(free.values())}
+    return seconds, ratios, {"presets": info, "release_s": {k: round(v, 3) for k, v in guarded.items()}}
+
+
 def turned_copy(volume, rotation):
     """The same CT with the patient turned by `rotation` (LPS) about the grid's centre: its voxels unchanged, its
     direction cosines and origin turned. Returns the copy and the map of LPS points into it."""
@@ -561,6 +600,10 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
     rec_seconds, rec_ratios, rec_info = bench_reconstruction(repeat)
     seconds.update(rec_seconds)
     ratios.update(rec_ratios)
+    print("expressions on the sample's fitted head ...")
+    ex_seconds, ex_ratios, ex_info = bench_expressions(repeat)
+    seconds.update(ex_seconds)
+    ratios.update(ex_ratios)
     print("automatic landmarks on the bundled sample ...")
     lm_seconds, lm_info = bench_landmarks(repeat)
     seconds.update(lm_seconds)
@@ -599,6 +642,7 @@ def run_bench(*, json_path: str | Path | None = None, data_dir: str | Path | Non
         "landmarks": lm_info,
         "accuracy": ev_info,
         "case_to_report": ch_info,
+        "expressions": ex_info,
         "planning_ct": pl_info,
         "face_between_landmarks": face,
         "gui": gui,

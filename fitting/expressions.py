@@ -276,6 +276,14 @@ class BoneGuard:
         self.parts = {"cranium": skull.submesh(~mandible_faces), "mandible": skull.submesh(mandible_faces)}
         self.closest = {k: ClosestPoint(m) for k, m in self.parts.items() if len(m.faces)}
         self.hinge, self.volume, self.bone_level = hinge, volume, bone_level
+        self._normal_parts: dict[str, tuple[cKDTree, np.ndarray]] = {}  # per part, once asked: for smoothed normals
+
+    def _smoothed_normals(self, part: str, points: np.ndarray) -> np.ndarray:
+        if part not in self._normal_parts:  # the triangles' tree and normals, built once (most of a pose's time)
+            mesh = self.parts[part]
+            self._normal_parts[part] = (cKDTree(mesh.vertices[mesh.faces].mean(1)), mesh.face_normals(unit=False))
+        tree, face_normals = self._normal_parts[part]
+        return smoothed_normals(self.parts[part], points, radius_mm=3.0, tree=tree, face_normals=face_normals)
 
     def signed(self, points: np.ndarray, jaw_angle: float = 0.0, *,
                normals_within_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
@@ -312,7 +320,7 @@ class BoneGuard:
                 # Away from the bone's nearest point (outwards), which a push along it reaches at once; the bone's
                 # smoothed normal where the point all but lies on the bone, or where, inside it, the nearest point
                 # lies against that normal (a thin plate's other side).
-                n = smoothed_normals(self.parts[k], closest[near], radius_mm=3.0)
+                n = self._smoothed_normals(k, closest[near])
                 off = np.sign(out[near])[:, None] * (at[k][near] - closest[near])
                 off_bone = (np.abs(out[near]) > ON_BONE_MM) & ((out[near] > 0) | (np.einsum("ij,ij->i", off, n) > 0))
                 n[off_bone] = off[off_bone] / np.linalg.norm(off[off_bone], axis=1)[:, None]
@@ -429,7 +437,7 @@ class Poser:
     def pose(self, weights: dict[str, float], *, clear_bone: bool = True) -> Posed:
         """The head with the shapes' `weights` (:meth:`Expressions.shape_weights`); the skin kept out of the bone
         if the poser has a :class:`BoneGuard` and `clear_bone` (the workstation's sliders skip it while they
-        move: ~0.6 s a pose on the sample, against ~5 ms without)."""
+        move: 0.4-1.1 s a preset on the sample, against ~5 ms without; `facerecon bench`)."""
         x = self.head.vertices
         rest = {s: w for s, w in weights.items() if not (self.jaw is not None and s == JAW_SHAPE)}
         brow = {s: w for s, w in rest.items() if s in self.brow_shapes}

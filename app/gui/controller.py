@@ -74,7 +74,7 @@ class CaseController(QObject):
         self.posed = None
         self._poser: tuple[tuple, object] | None = None  # ((the fit, the registration) it is for, its Poser)
         self._look: tuple[object, records.Look] | None = None  # (the fit it is for, its eyes and mouth opening)
-        # Connected first, so the views see the new fit already posed (live refits skip the bone guard: ~0.6 s).
+        # Connected first, so the views see the new fit already posed (live refits skip the bone guard: 0.4-1.1 s).
         self.reconstructionChanged.connect(lambda: self._repose(clear_bone=False))
 
     # --- opening --------------------------------------------------------------------------------------------

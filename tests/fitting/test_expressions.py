@@ -232,8 +232,9 @@ def test_no_skin_enters_the_bone_in_any_preset(poser_parts, expressions, templat
         cleared = bone["before_clearance"]["vertices_inside_bone"] - bone["vertices_inside_bone"]
         assert bone["vertices_pushed"] >= cleared, bone
         # The bone moves the skin no more than it needs: no vertex ends over 4 mm from where the expression put
-        # it (measured at most 3.7 mm, the smile; holding a vertex back by half its motion a round had held the
-        # middle of disgust's raised upper lip 10 mm below its neighbours, a spike).
+        # it (measured at most 2.6 mm here, the smile; 4.4 mm on `facerecon reconstruct`'s fit, its upper lip's
+        # inner side held back by a quarter of its 8.5 mm and pushed out 2 mm; holding a vertex back by half its
+        # motion a round had held the middle of disgust's raised upper lip 10 mm below its neighbours, a spike).
         free = poser.pose(expressions.shape_weights(name), clear_bone=False).vertices
         assert np.linalg.norm(posed.vertices - free, axis=1).max() < 4.0, name
     # The guard's own test: a point pushed 5 mm into the vault is inside, 5 mm out of it is outside.
@@ -250,8 +251,8 @@ def test_a_carried_smile_does_not_tear_the_lips(poser_parts, expressions, templa
     """The fit's Jacobians vary across the lips (the warp bends where the targets crowd over the teeth); carried
     by Jacobians averaged over too small a neighbourhood the smile tore the sample's lips: 374 triangles turned by
     more than 60° against the neutral head (averaged over ~4 mm), where the capture itself turns 26 on the
-    template. Over ~2 cm (JACOBIAN_SMOOTHING) it turns fewer than 150 (measured 111) and the mouth corners still
-    move their ~19 mm."""
+    template. Over ~2 cm (JACOBIAN_SMOOTHING) it turns fewer than 150 (measured 87 here, 114 on `facerecon
+    reconstruct`'s fit) and the mouth corners still move their ~19 mm."""
     from facerecon.fitting.reconstruct import folded
     from facerecon.volume.mesh import Mesh
 

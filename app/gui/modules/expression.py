@@ -1,6 +1,6 @@
 """The expression panel: the fitted head smiles, frowns or opens its jaw in the 3D view. A preset sets the action
 units' sliders; each slider is one FACS action unit's weight (0 to the capture's full extent). While a slider moves
-the head follows at once; when it is released the skin is kept out of the bone (~0.6 s). The posed head
+the head follows at once; when it is released the skin is kept out of the bone (0.4-1.1 s on the sample). The posed head
 can be saved as a PLY in the reconstruction's vertex order."""
 
 from __future__ import annotations
