@@ -72,8 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                 pl.set_background("#f4f1ec")
                 add_meshes(pl, meshes)
                 if row == 0:
-                    pl.add_text(name, font_size=11, color="black")
-                set_view(pl, centre + [0.0, 0.0, -10.0], radius * 0.6, view)
+                    pl.add_text(name, position=(6, 208), font_size=10, color="black")  # a fixed size in every panel
+                set_view(pl, centre + [0.0, 0.0, 12.0], radius * 0.66, view)
         image = pl.screenshot(return_img=True)
     write_png(image, args.out, {"Software": "scripts/render_expressions.py",
                                 "Source": f"{args.folder} (input sha256 {record['input']['sha256']}); "
