@@ -52,7 +52,7 @@ def extract(case: Case, out: Path, *, preview: bool = True, progress: Progress |
 def _write_extract(case: Case, out: Path, preview: bool, mon: Progress, t0: float,
                    timings: dict[str, float]) -> dict[str, Any]:  # fmt: skip
     t = time.perf_counter()
-    meshes = records.write_surfaces(case, out)
+    meshes = {**records.write_surfaces(case, out), **records.write_registration(case, out)}
     timings["write_meshes"] = time.perf_counter() - t
     pictures = {}
     if preview:

@@ -41,6 +41,7 @@ Every landmark carries a one-line reason (the rule used, or the registration fig
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -68,7 +69,8 @@ from facerecon.volume.progress import Progress, scaled, tick
 from facerecon.volume.sample import interpolated
 
 __all__ = ["Detection", "Registration", "register_atlas", "detect_landmarks", "DetectOptions", "FieldOfView",
-           "atlas_from_reference", "carried_directions", "gonial_angle", "registered_orientation"]
+           "atlas_from_reference", "carried_directions", "gonial_angle", "made_on", "registered_orientation",
+           "registration_arrays", "registration_from_arrays"]
 
 #: Helper points of the reference skull that are not catalogue landmarks.
 HELPERS = ("po_L", "po_R", "cd_L", "cd_R")
@@ -151,6 +153,47 @@ class Registration:
                                          self.sigma_mm)  # fmt: skip
         T = self.motion(part)
         return (q - T.translation) @ T.rotation / T.scale
+
+
+_ARRAYS = ("points", "parts", "rigid_points", "moved", "residual_mm", "paired")
+
+
+def made_on(atlas: SkullAtlas, skull: Mesh, options: DetectOptions) -> dict[str, Any]:
+    """What a registration is made from, as it records it (``info["made_on"]``): the bone surface's and the
+    reference skull's SHA-256 (:meth:`Mesh.sha256`) and the registration's options. A registration read back
+    stands for one made again exactly when these are the same."""
+    keys = ("atlas_spacing_mm", "target_spacing_mm", "sigmas_mm", "max_dist_mm", "iterations", "pitches_deg",
+            "jaw_angles_deg", "axes_known", "scale_range")  # fmt: skip
+    return {"skull_sha256": skull.sha256(), "reference_sha256": atlas.mesh.sha256(),
+            "options": {k: list(v) if isinstance(v, tuple) else v for k, v in
+                        ((k, getattr(options, k)) for k in keys)}}  # fmt: skip
+
+
+def registration_arrays(reg: Registration) -> dict[str, np.ndarray]:
+    """`reg` as named arrays (for an ``.npz``; no pickled objects): the samples, both parts' motions, the field's
+    width and ``info`` as JSON."""
+    out = {k: np.asarray(getattr(reg, k)) for k in _ARRAYS}
+    for part in ("cranium", "mandible"):
+        m = getattr(reg, part)
+        out.update({f"{part}_scale": np.array(float(m.scale)), f"{part}_rotation": np.asarray(m.rotation, float),
+                    f"{part}_translation": np.asarray(m.translation, float)})  # fmt: skip
+    out.update(sigma_mm=np.array(float(reg.sigma_mm)), info_json=np.array(json.dumps(reg.info, default=_plain)))
+    return out
+
+
+def _plain(value: Any) -> Any:
+    """A numpy value in a registration's info as JSON (anything else as its text)."""
+    return value.tolist() if isinstance(value, np.ndarray | np.generic) else str(value)
+
+
+def registration_from_arrays(arrays) -> Registration:
+    """The :class:`Registration` :func:`registration_arrays` made (raises KeyError or ValueError if they are not
+    one)."""
+    motion = {part: Similarity(float(arrays[f"{part}_scale"]), np.asarray(arrays[f"{part}_rotation"], float),
+                               np.asarray(arrays[f"{part}_translation"], float)) for part in ("cranium", "mandible")}
+    return Registration(*(np.asarray(arrays[k]) for k in _ARRAYS[:4]), motion["cranium"], motion["mandible"],
+                        float(arrays["sigma_mm"]), np.asarray(arrays["residual_mm"]),
+                        np.asarray(arrays["paired"], bool), json.loads(str(arrays["info_json"])))  # fmt: skip
 
 
 def _overlap(S: Similarity, pts, nrm, tree: cKDTree, tn: np.ndarray, tol: float = 3.0) -> float:
@@ -298,6 +341,7 @@ def register_atlas(atlas: SkullAtlas, skull: Mesh, options: DetectOptions = Dete
                      "median_residual_mm": (round(float(np.median(nr["residual_mm"][nr["paired"]])), 2)
                                             if nr["paired"].any() else None)},  # fmt: skip
         "timings_s": {"rigid": round(t_rigid, 3), "nonrigid": round(time.perf_counter() - t0 - t_rigid, 3)},
+        "made_on": made_on(atlas, skull, options),
     }
     return Registration(A, Ap, rigid_points, moved, S, J, options.sigmas_mm[-1], nr["residual_mm"], nr["paired"], info)
 

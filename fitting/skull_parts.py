@@ -44,11 +44,14 @@ def posed_atlas(atlas: SkullAtlas, reg: Registration) -> Mesh:
 
 
 def isolate_skull(skull: Mesh, atlas: SkullAtlas, *, axes_known: bool = True, tolerance_mm: float = TOLERANCE_MM,
+                  registration: Registration | None = None,
                   progress=None) -> tuple[Mesh, Mesh, Registration, dict[str, Any]]:  # fmt: skip
     """Split `skull` (a bone surface) into the skull proper and the other bone (see the module's notes).
 
     Returns the skull, the other bone (possibly empty), the registration (reusable for the landmarks: the skull
-    proper is the same surface where it counts) and a summary for the records.
+    proper is the same surface where it counts) and a summary for the records. A `registration` given (one made
+    on this very surface before, read back: see :func:`~facerecon.fitting.autolandmarks.made_on`) is used instead
+    of registering again.
 
     Raises
     ------
@@ -56,7 +59,7 @@ def isolate_skull(skull: Mesh, atlas: SkullAtlas, *, axes_known: bool = True, to
         The bone surface is too small to register.
     """
     t0 = time.perf_counter()
-    reg = register_atlas(atlas, skull, DetectOptions(axes_known=axes_known), progress=progress)
+    reg = registration or register_atlas(atlas, skull, DetectOptions(axes_known=axes_known), progress=progress)
     scale = float(reg.cranium.scale)
     if not PLAUSIBLE_SCALE[0] <= scale <= PLAUSIBLE_SCALE[1]:
         # Not a human skull at a plausible size (a phantom, or bone the registration could not make sense of):
@@ -86,6 +89,8 @@ def isolate_skull(skull: Mesh, atlas: SkullAtlas, *, axes_known: bool = True, to
         "orientation": registered_orientation(atlas, reg),
         "seconds": round(time.perf_counter() - t0, 2),
     }
+    if registration is not None:
+        info["registration"] = "read back: made on this bone surface before (same SHA-256, reference and options)"
     if other.n_triangles:
         lo, hi = other.vertices.min(0), other.vertices.max(0)
         info["other_extent_mm"] = [round(float(x), 1) for x in hi - lo]

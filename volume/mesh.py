@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,13 @@ class Mesh:
     @property
     def n_triangles(self) -> int:
         return int(self.faces.shape[0])
+
+    def sha256(self) -> str:
+        """SHA-256 of the positions (float64) and triangles (int64) as held: what identifies the surface a result
+        was computed on (a PLY's float32 rounding makes another surface)."""
+        digest = hashlib.sha256(self.vertices.tobytes())
+        digest.update(self.faces.tobytes())
+        return digest.hexdigest()
 
     def face_normals(self, *, unit: bool = True) -> np.ndarray:
         """(F, 3) face normals (area-weighted, i.e. twice the area, when `unit` is false)."""

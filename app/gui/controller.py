@@ -401,8 +401,9 @@ class CaseController(QObject):
         self.expression = dict(weights)
         if self.expression and self.case.reconstruction is not None and self.case.registration is None \
                 and "register" not in [self.busy, *(n for n, _ in self._queue)]:
-            # A case read back from its folder has its skull but not the registration that finds the condyles
-            # and the mandible: made once, off the GUI thread; the head is posed again when it is there.
+            # A case read back from a folder without its registration.npz has its skull but not the registration
+            # that finds the condyles and the mandible: made once, off the GUI thread; the head is posed again
+            # when it is there.
             self.enqueue("register", steps.register)
         self.posed = (self.poser().pose(self.expression, clear_bone=clear_bone)
                       if self.expression and self.case.reconstruction is not None else None)  # fmt: skip

@@ -162,6 +162,9 @@ class Case:
         self.volume: Volume | None = None
         self.surfaces: Surfaces | None = None
         self.skull_registration: tuple[Mesh, Registration] | None = None  # (skull it was made on, registration)
+        #: A registration read back from a folder (``registration.npz``), taken by the extraction when the bone
+        #: surface it makes is the one the registration was made on (:func:`~facerecon.fitting.autolandmarks.made_on`).
+        self.recorded_registration: Registration | None = None
         self.field_of_view: FieldOfView | None = None
         self.axes_known: bool = True
         self.landmarks: dict[str, Landmark] = {n: Landmark(n) for n in skull_landmark_ids()}

@@ -5,7 +5,8 @@ exclusions, fit options, template and table versions, every skull landmark with 
 the guides, what is stale, the SHA-256 of every other file) and the files the commands write, so 3D Slicer,
 MeshLab or a script can read them too:
 
-- ``skin.ply``, ``skull.ply`` — the surfaces (float64 positions, so they read back exactly);
+- ``skin.ply``, ``skull.ply`` — the surfaces (float64 positions, so they read back exactly); ``registration.npz``
+  — the reference skull's registration to that skull (the workstation need not register again on opening);
 - ``skull_landmarks.mrk.json`` (3D Slicer markups), ``guides.json``;
 - ``reconstruction.ply`` (float64), ``skin_targets.mrk.json``, ``reconstruction.json``, ``fit_state.npz`` (the
   warp's pairs, for a refit after loading);
@@ -21,7 +22,6 @@ derived files are dropped and their products marked missing — and nothing half
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import weakref
 from pathlib import Path
@@ -42,7 +42,7 @@ from facerecon.volume.surfaces import Surfaces, Thresholds
 
 from . import records
 from .case import DEPENDS, Case, ExtractChoice, FitChoice, Landmark, TableChoice, TrueSkinComparison
-from .provenance import environment, json_bytes, sha256_file
+from .provenance import environment, json_bytes, npz_bytes, sha256_file
 
 FORMAT = "facerecon case"
 VERSION = 1
@@ -58,12 +58,6 @@ def _sha(data: bytes) -> str:
 
 def _json_bytes(doc: Any) -> bytes:
     return json_bytes(doc, indent=1)
-
-
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
 
 
 def _points(lm: LandmarkSet) -> dict[str, Any]:
@@ -125,17 +119,19 @@ def case_files(case: Case) -> dict[str, tuple[bytes, str]]:
                           "hb_skull_points": np.array(list(hb.skull_points.values())).reshape(-1, 3),
                           "hb_frame": np.array([hb.frame.origin, hb.frame.left, hb.frame.anterior,
                                                 hb.frame.superior])})  # fmt: skip
-        files["fit_state.npz"] = _npz_bytes(state)
+        files["fit_state.npz"] = npz_bytes(state)
         files["reconstruction.json"] = _json_bytes({
             "skull_landmarks": _points(r.skull_landmarks), "skin_targets": _points(r.skin_targets),
             "depths": r.depths, "extra_landmarks": r.extra, "hints": r.hints, "skin_skull": r.stages,
             "notes": r.notes, "timings_s": r.timings, "versus_true_skin": case.versus_true_skin, "folds": r.folds,
             "face_model": r.face_model,
         })  # fmt: skip
+    if case.registration is not None:
+        files[records.REGISTRATION] = records.registration_bytes(case.registration)
     c = case.comparison
     if c is not None:
         ev = c.evaluation
-        files["evaluation.npz"] = _npz_bytes({"recon_signed": ev.recon_signed, "recon_region": ev.recon_region,
+        files["evaluation.npz"] = npz_bytes({"recon_signed": ev.recon_signed, "recon_region": ev.recon_region,
                                               "truth_signed": ev.truth_signed, "truth_region": ev.truth_region})
         files["metrics.json"] = _json_bytes({**ev.metrics, "landmarks": c.landmark_depths, "units": "mm",
                                              "frame": "LPS"})  # fmt: skip
@@ -285,6 +281,8 @@ def _case_from(doc: dict[str, Any], folder: Path) -> Case:
                                  Thresholds(**doc["thresholds"]), doc.get("surfaces_info") or {})  # fmt: skip
     elif doc.get("thresholds"):
         notes.append("skin.ply/skull.ply do not match case.json; the surfaces will be extracted again")
+    if case.surfaces is not None and records.REGISTRATION in fresh:
+        _take_registration(case, folder / records.REGISTRATION)
     case.landmarks = {n: Landmark(n, None if v["point_lps"] is None else np.asarray(v["point_lps"], float),
                                   v["status"], v["confidence"], v["reason"])
                       for n, v in doc["landmarks"].items()}  # fmt: skip
@@ -410,7 +408,24 @@ def case_from_extract_folder(folder: str | Path) -> tuple[Case, dict[str, Any]]:
     case.input_record = {k: v for k, v in record["input"].items() if k != "format"}
     case.surfaces = Surfaces(skin, skull, thresholds, {"parameters": record.get("parameters", {})})
     case.mark_made("surfaces")
+    if _sealed(folder, record, records.REGISTRATION):
+        _take_registration(case, folder / records.REGISTRATION)
     return case, record
+
+
+def _sealed(folder: Path, record: dict[str, Any], name: str) -> bool:
+    """Whether `folder` holds `name` as the `record` that lists it describes (a file that does not match is not
+    an error where it only spares work: it is not used)."""
+    sha = record.get("outputs_sha256", {}).get(name)
+    return sha is not None and (folder / name).is_file() and sha256_file(folder / name) == sha
+
+
+def _take_registration(case: Case, path: Path) -> None:
+    """The registration a folder keeps with the skull it has (written with it), for the case's skull as read
+    (it was made on that bone surface before its isolation, as the extraction that wrote both used it)."""
+    reg = records.read_registration(path)
+    if reg is not None and reg.info["made_on"]["options"].get("axes_known") == case.axes_known:
+        case.skull_registration = (case.surfaces.skull, reg)
 
 
 def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str, Any]]:
@@ -448,6 +463,8 @@ def case_from_reconstruction_folder(folder: str | Path) -> tuple[Case, dict[str,
         raise CaseFolderError(f"{record_path}: not a reconstruction record ({exc})") from None
     case.input_record = {k: v for k, v in record["input"].items() if k != "format"}
     case.recorded_reference_directions = _directions(p.get("reference_directions"))
+    if _sealed(folder, record, records.REGISTRATION):  # taken if the CT extracted again gives the same bone
+        case.recorded_registration = records.read_registration(folder / records.REGISTRATION)
     case.set_landmark_set(landmarks, {"kind": "file", "path": str(folder / "skull_landmarks.mrk.json")})
     # The guides the fit used (a file named in the record, or the measured ones the folder keeps), for a fit
     # made again with the same choices (the perfect-depth decomposition).

@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import platform
 import sys
+import zipfile
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from facerecon import __version__
 from facerecon.volume.files import atomic_write_bytes, readable
@@ -69,6 +73,18 @@ def json_bytes(record: Any, *, indent: int = 2) -> bytes:
     """A JSON record as UTF-8 (numpy values and paths as plain JSON; floats to their last digit; file names the
     locale could not decode as readable text, see :func:`facerecon.volume.files.readable`)."""
     return (json.dumps(_text(record), indent=indent, sort_keys=False, default=_jsonable) + "\n").encode("utf-8")
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """An ``.npz`` (as numpy.load reads it; no pickled objects) whose bytes depend on the arrays alone: numpy's
+    own writer stamps each member with the time, so the same arrays saved a second apart would hash apart."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:  # stored, as numpy.savez
+        for name, value in arrays.items():
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), member.getvalue())
+    return buf.getvalue()
 
 
 def _text(obj: Any) -> Any:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from facerecon.fitting.autolandmarks import Detection
+from facerecon.fitting.autolandmarks import Detection, Registration, registration_arrays, registration_from_arrays
 from facerecon.fitting.colour import DEFAULT_COLOURS, Colours, hsv_rgb, texture, texture_uv
 from facerecon.fitting.evaluate import REGIONS, SIGN_NOTE, error_colours
 from facerecon.fitting.expressions import (
@@ -45,7 +45,7 @@ from facerecon.volume.gltf import GltfMesh, write_glb
 from facerecon.volume.mesh import Mesh, write_ply
 
 from .case import Case
-from .provenance import environment, hash_input, sha256_file, write_json
+from .provenance import environment, hash_input, npz_bytes, sha256_file, write_json
 
 EXTRACT_OUTPUTS = {
     "skin.ply": "outer skin, binary PLY, vertices in the CT's LPS mm, outward normals",
@@ -60,6 +60,10 @@ LANDMARK_OUTPUTS = {
                       "scanner axes), registration figures, timings and provenance",
 }  # fmt: skip
 WARP_STATE = "warp_state.npz"
+REGISTRATION = "registration.npz"
+REGISTRATION_OUTPUT = {REGISTRATION: "the reference skull's registration to this skull (what isolates the skull, tells "
+                                     "the mandible apart and carries the landmarks), for the commands that read "
+                                     "this folder: made again only if the bone surface differs"}  # fmt: skip
 EXPRESSIONS_RECORD = "expressions.json"
 CUSTOM_EXPRESSION = "custom"  # the name of an expression given by action units or shapes rather than a preset
 EXPRESSION_FILES = tuple(f"reconstruction_{n}.ply" for n in (*PRESETS, CUSTOM_EXPRESSION))
@@ -68,12 +72,12 @@ EVALUATE_FILES = ("error_map.ply", "distances.csv", "metrics.json", "report.html
 # of its results. A run replaces its own files and those of the later commands made in the same folder (they were
 # made from what it replaces); the files of the earlier commands stay.
 RESULT_SETS = (
-    ("extract.json", (*EXTRACT_OUTPUTS, *OTHER_BONE, "preview.png", "extract.json")),
+    ("extract.json", (*EXTRACT_OUTPUTS, *OTHER_BONE, REGISTRATION, "preview.png", "extract.json")),
     ("landmarks.json", (*LANDMARK_OUTPUTS, "landmarks.png")),
-    ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", "reconstruction.ply", "reconstruction.obj",
-                             "skin_targets.mrk.json", "preview.png", WARP_STATE, *EXPRESSION_FILES, EXPRESSIONS_RECORD,
-                             "reconstruction.glb", "reconstruction.mtl", "reconstruction_texture.png", "eyes.ply",
-                             "mouth.ply", "reconstruction.json")),
+    ("reconstruction.json", (*LANDMARK_OUTPUTS, "landmarks.png", REGISTRATION, "reconstruction.ply",
+                             "reconstruction.obj", "skin_targets.mrk.json", "preview.png", WARP_STATE,
+                             *EXPRESSION_FILES, EXPRESSIONS_RECORD, "reconstruction.glb", "reconstruction.mtl",
+                             "reconstruction_texture.png", "eyes.ply", "mouth.ply", "reconstruction.json")),
     ("metrics.json", EVALUATE_FILES),
 )  # fmt: skip
 
@@ -179,6 +183,32 @@ def write_surfaces(case: Case, out: Path) -> dict[str, str]:
         write_ply(s.other_bone, out / "other_bone.ply", comments=comment + ["bone that is not cranium or mandible"])
         return {**EXTRACT_OUTPUTS, **OTHER_BONE}
     return dict(EXTRACT_OUTPUTS)
+
+
+def registration_bytes(reg: Registration) -> bytes:
+    """``registration.npz`` of `reg` (arrays only: :func:`registration_arrays`; the same bytes for the same
+    registration)."""
+    return npz_bytes(registration_arrays(reg))
+
+
+def write_registration(case: Case, out: Path) -> dict[str, str]:
+    """``registration.npz`` of the case's registration, if it has one for its skull; the outputs entry."""
+    if case.registration is None:
+        return {}
+    atomic_write_bytes(out / REGISTRATION, [registration_bytes(case.registration)])
+    return dict(REGISTRATION_OUTPUT)
+
+
+def read_registration(path: Path) -> Registration | None:
+    """The registration a folder keeps, or None if it has none usable (missing, unreadable, from before the
+    registration recorded what it was made on, or made on another reference skull): it is then made again."""
+    try:
+        with np.load(path, allow_pickle=False) as arrays:
+            reg = registration_from_arrays(arrays)
+    except (OSError, KeyError, ValueError, EOFError):
+        return None
+    made = reg.info.get("made_on") or {}
+    return reg if made.get("reference_sha256") == load_atlas().mesh.sha256() else None
 
 
 # --- landmarks -------------------------------------------------------------------------------------------------
@@ -409,6 +439,7 @@ def write_reconstruction(case: Case, out: Path, *, pictures: dict[str, str] | No
     warp, linear = write_warp_state(result, out, hinge, globes)
     files[WARP_STATE] = ("the fit's last warp, the similarity's scale and rotation, the jaw's hinge and the eyes "
                          "(what `facerecon pose` needs)")  # fmt: skip
+    files.update(write_registration(case, out))
     poser = head_poser(case, result.mesh, jacobians(warp, linear, result.aligned_template.vertices, result.mesh.faces),
                        hinge, globes)  # fmt: skip
     files.update(write_textured(poser, template, look, out, comments))

@@ -26,6 +26,7 @@ from facerecon.fitting.autolandmarks import (
     LandmarkError,
     Registration,
     detect_landmarks,
+    made_on,
     register_atlas,
 )
 from facerecon.fitting.evaluate import depths_along, measured_depths, summary, true_depths
@@ -97,9 +98,13 @@ def extract(case: Case, *, progress: Progress | None = None, cancel: CancelToken
 def _skull_proper(case: Case, surfaces: Surfaces, *, progress: Progress | None = None) -> Surfaces:
     """`surfaces` with the skull made cranium and mandible only (:func:`isolate_skull`); the other bone is kept in
     ``surfaces.other_bone`` and the registration for :func:`detect`."""
+    atlas, recorded = load_atlas(), case.recorded_registration
+    if recorded is not None and recorded.info.get("made_on") != made_on(
+            atlas, surfaces.skull, DetectOptions(axes_known=case.axes_known)):
+        recorded = None  # made on another bone surface (other levels, another CT, other code): registered again
     try:
-        skull, other, reg, info = isolate_skull(surfaces.skull, load_atlas(), axes_known=case.axes_known,
-                                                progress=progress)  # fmt: skip
+        skull, other, reg, info = isolate_skull(surfaces.skull, atlas, axes_known=case.axes_known,
+                                                registration=recorded, progress=progress)  # fmt: skip
     except LandmarkError as exc:
         surfaces.info["skull"]["isolation"] = {"skipped": str(exc)}
         return surfaces
@@ -112,7 +117,8 @@ def _skull_proper(case: Case, surfaces: Surfaces, *, progress: Progress | None =
 
 def register(case: Case, *, progress: Progress | None = None, cancel: CancelToken | None = None) -> Registration:
     """The reference skull registered to the case's skull (what tells the mandible and its condyles apart): the
-    extraction's, or made again for a skull read back from a case folder (~10 s)."""
+    extraction's, one a folder kept with its skull (``registration.npz``), or made again for a skull read back
+    without one (~4 s on the sample)."""
     surfaces = extract(case, progress=progress, cancel=cancel)
     if case.registration is not None:
         return case.registration

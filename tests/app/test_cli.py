@@ -42,7 +42,8 @@ def test_extract_writes_surfaces_record_and_preview(tmp_path, phantom_mha, small
     out = tmp_path / "out"
     rc = main(["extract", str(phantom_mha), "--out", str(out), "--triangles", "20000"])
     assert rc == 0
-    assert sorted(p.name for p in out.iterdir()) == ["extract.json", "preview.png", "skin.ply", "skull.ply"]
+    assert sorted(p.name for p in out.iterdir()) == ["extract.json", "preview.png", "registration.npz", "skin.ply",
+                                                       "skull.ply"]
     record = json.loads((out / "extract.json").read_text())
     assert record["input"]["sha256"] == hashlib.sha256(phantom_mha.read_bytes()).hexdigest()
     assert record["thresholds"]["skin_method"].startswith("histogram")

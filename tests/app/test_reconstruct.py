@@ -137,6 +137,44 @@ def test_expressions_are_written_beside_the_head_and_pose_makes_them_again(cli_r
     assert not (copy / "reconstruction_sad.ply").exists()
 
 
+def test_the_folder_keeps_the_registration_for_the_commands_that_extract_again(cli_run, monkeypatch):
+    """`evaluate` and `pose` extract the folder's CT again; the reference skull's registration that isolates the
+    skull (~4 s) is read back from registration.npz when the extraction gives the very bone surface it was made on
+    (the same SHA-256, reference skull and options): the jaw turns about the same hinge. A surface one vertex
+    1 um off is registered again."""
+    from dataclasses import replace
+
+    from facerecon.fitting import skull_parts
+    from facerecon.fitting.landmarks import LandmarkError
+    from facerecon.jobs import open_reconstruction
+    from facerecon.session import records, steps
+    from facerecon.volume.mesh import Mesh
+
+    out, record = cli_run
+    assert "registration.npz" in record["outputs_sha256"]
+    case, _ = open_reconstruction(out)
+    recorded = case.recorded_registration
+    assert recorded is not None
+    steps.extract(case)
+    assert case.surfaces.info["skull"]["isolation"]["registration"].startswith("read back")
+    assert case.registration is recorded
+    np.testing.assert_array_equal(records.case_hinge(case).centre, records.read_warp_state(out)[3].centre)
+
+    def registers(*args, **kwargs):
+        raise LandmarkError("registered again")
+
+    monkeypatch.setattr(skull_parts, "register_atlas", registers)
+    bone = case.surfaces.skull  # a surface as the registration would record it had it been made on it
+    case.recorded_registration = replace(recorded, info={**recorded.info, "made_on": {
+        **recorded.info["made_on"], "skull_sha256": bone.sha256()}})
+    kept = steps._skull_proper(case, replace(case.surfaces, skull=bone))
+    assert kept.info["skull"]["isolation"]["registration"].startswith("read back")
+    moved = bone.vertices.copy()
+    moved[0, 0] += 1e-3
+    again = steps._skull_proper(case, replace(case.surfaces, skull=Mesh(moved, bone.faces)))
+    assert again.info["skull"]["isolation"] == {"skipped": "registered again"}
+
+
 def test_the_textured_head_opens_in_other_readers(cli_run):
     """reconstruction.glb (glTF 2.0 binary) holds three meshes — the textured skin with the expression presets as
     named morph targets (the mouth's inside its second primitive, opening with them), and the eyes with their

@@ -217,7 +217,7 @@ def test_a_file_from_another_run_is_refused(phantom_ct, tmp_path):
     with pytest.raises(CaseFolderError, match="skull.ply: not the file extract.json describes"):
         case_from_extract_folder(a)
     record = json.loads((b / "extract.json").read_text())
-    assert set(record["outputs_sha256"]) == {"skin.ply", "skull.ply"}
+    assert set(record["outputs_sha256"]) == {"skin.ply", "skull.ply", "registration.npz"}
 
 
 def test_the_report_is_not_written_into_a_case_folder(tmp_path):

@@ -230,9 +230,17 @@ def test_landmarks_command(tmp_path, shared_data, capsys):
     ex = tmp_path / "extract"
     assert main(["extract", str(shared_data / "headsq-quarter" / "headsq_quarter_approxHU.mha"), "--out", str(ex),
                  "--no-preview"]) == 0  # fmt: skip
+    # The extraction's registration is kept with the skull it isolated, and the landmarks use it (as `landmarks`
+    # on the CT itself does) instead of registering again; a file that is not the one extract.json describes is
+    # not used, and not an error.
+    from facerecon.session.folder import case_from_extract_folder
+
+    kept = case_from_extract_folder(ex)[0].registration
+    assert kept is not None and kept.info["made_on"]["skull_sha256"] != kept.info["made_on"]["reference_sha256"]
     out = tmp_path / "lm"
     assert main(["landmarks", str(ex), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
+    assert json.loads((out / "landmarks.json").read_text())["registration"]["made_on"] == kept.info["made_on"]
     assert "undefined (not in the scan): tr" in printed
     schema = json.loads((shared_data / "formats" / "markups-schema-v1.0.3.json").read_text())
     doc = json.loads((out / "skull_landmarks.mrk.json").read_text())
@@ -245,6 +253,8 @@ def test_landmarks_command(tmp_path, shared_data, capsys):
     assert record["atlas"]["version"].startswith("skull-template") and len(record["input"]["sha256"]) == 64
     assert set(record["landmarks"]) == set(skull_landmark_ids()) and "rotation_scanner_to_head" in record["orientation"]
     assert (out / "landmarks.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (ex / "registration.npz").write_bytes(b"not a registration")
+    assert case_from_extract_folder(ex)[0].registration is None
     # A folder that is neither a CT nor an extract folder: one line, nothing written.
     bad = tmp_path / "empty"
     bad.mkdir()

@@ -170,6 +170,11 @@ def test_save_and_load_round_trip(fitted, tmp_path):
         "within_2_5mm_pct"]
     assert loaded.stale() == [] and loaded.table_choice == fitted.table_choice
     assert loaded.guides.points.keys() == fitted.guides.points.keys()
+    # The registration that isolated the skull comes along (the workstation had made it again, ~4 s, on opening).
+    assert "registration.npz" in hashes and loaded.registration is not None
+    np.testing.assert_array_equal(loaded.registration.moved, fitted.registration.moved)
+    assert loaded.registration.forward(loaded.registration.points[:5], 0).tolist() == \
+        fitted.registration.forward(fitted.registration.points[:5], 0).tolist()
     # The loaded case refits like the saved one (the warp state came along).
     a = steps.refit(fitted, "g", fitted.landmarks["g"].point_lps + 1.0).mesh.vertices
     b = steps.refit(loaded, "g", loaded.landmarks["g"].point_lps + 1.0).mesh.vertices
@@ -182,8 +187,10 @@ def test_autosave_rewrites_only_what_changed_and_a_crash_keeps_the_last_edit(fit
     save_case(fitted, folder)
     skin_mtime = (folder / "skin.ply").stat().st_mtime_ns
     fitted.place_landmark("n", fitted.landmarks["n"].point_lps + np.array([0.0, 0.0, 1.0]))
+    registration_mtime = (folder / "registration.npz").stat().st_mtime_ns
     save_case(fitted, folder)
     assert (folder / "skin.ply").stat().st_mtime_ns == skin_mtime  # unchanged files are not rewritten
+    assert (folder / "registration.npz").stat().st_mtime_ns == registration_mtime  # the same bytes when unchanged
     # A crash while saving the next edit: every file but case.json was renamed into place.
     edited = fitted.landmarks["n"].point_lps + np.array([0.0, 0.0, 2.0])
     fitted.place_landmark("n", edited)
@@ -270,11 +277,14 @@ def test_the_face_model_choice_and_its_fit_survive_the_case_folder(fitted, tmp_p
 
 
 def test_a_case_read_back_fits_along_the_directions_it_was_saved_with(fitted, tmp_path):
-    """The reference skull's directions come from its registration, which a case folder does not keep: the
-    directions the fit had are saved and a fit on the case read back lays its depths along the very same ones."""
+    """The reference skull's directions come from its registration, which a case folder keeps; one that has not
+    (saved before it did, or the file gone) has the directions the fit had saved, and a fit on the case read back
+    lays its depths along the very same ones."""
     saved = fitted.reference_directions()
     assert fitted.registration is not None and len(saved) >= 30
     save_case(fitted, tmp_path / "case")
+    assert load_case(tmp_path / "case").reference_directions() == saved  # carried by the registration read back
+    (tmp_path / "case" / "registration.npz").unlink()
     loaded = load_case(tmp_path / "case")
     assert loaded.registration is None and loaded.reference_directions() == saved
     again = steps.fit(loaded)
