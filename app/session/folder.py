@@ -132,7 +132,7 @@ def case_files(case: Case) -> dict[str, tuple[bytes, str]]:
     if c is not None:
         ev = c.evaluation
         files["evaluation.npz"] = npz_bytes({"recon_signed": ev.recon_signed, "recon_region": ev.recon_region,
-                                              "truth_signed": ev.truth_signed, "truth_region": ev.truth_region})
+                                             "truth_signed": ev.truth_signed, "truth_region": ev.truth_region})
         files["metrics.json"] = _json_bytes({**ev.metrics, "landmarks": c.landmark_depths, "units": "mm",
                                              "frame": "LPS"})  # fmt: skip
     return {**surfaces, **{name: (data, _sha(data)) for name, data in files.items()}}

@@ -564,9 +564,22 @@ def head_look(case: Case, colours: Colours | None = None, *, with_texture: bool 
     eyes, notes = place_eyes(result.skull_landmarks, frame["left"], frame["anterior"], frame["superior"],
                              colours.iris)  # fmt: skip
     template = case.template
-    return Look(colours, texture(template, colours) if with_texture else None, eyes, notes, frame["left"],
-                lid_edges(template.mesh.faces, template.region_mask("eyelids")), frame["anterior"],
-                mouth_edge(template.mesh.faces, template.region_mask("lips")))
+    lids, mouth = template_openings(template)
+    return Look(colours, texture(template, colours) if with_texture else None, eyes, notes, frame["left"], lids,
+                frame["anterior"], mouth)
+
+
+_OPENINGS: list[tuple[Any, list[np.ndarray], np.ndarray | None]] = []  # (template, its openings): the last asked
+
+
+def template_openings(template) -> tuple[list[np.ndarray], np.ndarray | None]:
+    """The template's eye openings (:func:`.eyes.lid_edges`) and mouth opening (:func:`.mouth.mouth_edge`),
+    found once per template (~0.12 s: the workstation asks again after every refit)."""
+    if not _OPENINGS or _OPENINGS[0][0] is not template:
+        faces = template.mesh.faces
+        _OPENINGS[:] = [(template, lid_edges(faces, template.region_mask("eyelids")),
+                         mouth_edge(faces, template.region_mask("lips")))]  # fmt: skip
+    return _OPENINGS[0][1], _OPENINGS[0][2]
 
 
 def eye_sockets(look: Look, vertices: np.ndarray) -> list[Eye]:
