@@ -52,7 +52,8 @@ lint: setup installed
 	PYTHONPATH=$(INSTALLED) $(BIN)/lint-imports
 
 test: setup lint
-	QT_API=pyqt6 $(BIN)/python -m pytest -n auto --dist loadfile
+	QT_API=pyqt6 $(BIN)/python -m pytest -n auto --dist loadfile -m "not alone"
+	QT_API=pyqt6 $(BIN)/python -m pytest -m alone
 	QT_API=pyqt6 PYTHONPATH=$(INSTALLED) $(BIN)/python -m pytest -p no:cacheprovider -m installed
 
 bench: setup

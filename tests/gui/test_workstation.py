@@ -205,6 +205,7 @@ def test_a_bad_file_is_a_dialog_with_one_line_not_a_traceback(window, tmp_path, 
     window.errors.clear()
 
 
+@pytest.mark.alone
 def test_a_step_runs_off_the_gui_thread_and_cancel_stops_it(window, qtbot):
     ctl = window.ctl
     before = {n: (lm.status, None if lm.point_lps is None else lm.point_lps.copy())

@@ -222,6 +222,7 @@ def test_damaged_case_folders_are_one_line(tmp_path):
         load_case(tmp_path)
 
 
+@pytest.mark.alone
 def test_a_cancel_during_the_skull_registration_stops_within_a_second_and_writes_nothing(tmp_path):
     """The reference skull is registered while the skull is told from the other bone (the landmarks reuse it):
     a cancel there stops the `landmarks` job, and the case keeps neither surfaces nor landmarks."""
