@@ -187,8 +187,7 @@ def bench_expressions(repeat: int) -> tuple[dict[str, float], dict[str, float], 
 
     sample = resource_path("samples", "vhf")
     case = Case.open(sample / "vhf_head_1mm.mha")
-    steps.extract(case)
-    steps.register(case)
+    steps.extract(case)  # with the registration that finds the condyles and the mandible
     case.set_landmark_set(read_markups(sample / "skull_landmarks.mrk.json"), {"kind": "file"})
     case.set_guides(load_guides(sample / "guides.json"), {"kind": "file", "path": "", "sha256": ""})
     r = steps.fit(case)

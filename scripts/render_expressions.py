@@ -26,12 +26,13 @@ from PIL import Image
 
 from facerecon.fitting.colour import texture_uv
 from facerecon.fitting.expressions import PRESETS, shipped_expressions
-from facerecon.fitting.eyes import lid_edges, place_eyes, with_sockets
+from facerecon.fitting.eyes import place_eyes, with_sockets
 from facerecon.fitting.landmarks import read_markups
-from facerecon.fitting.mouth import cavity, mouth_edge
+from facerecon.fitting.mouth import cavity
 from facerecon.fitting.template import load_template
 from facerecon.jobs import pose
 from facerecon.render import add_meshes, centre_radius, head_meshes, panels, set_view, write_png
+from facerecon.session.records import template_openings
 from facerecon.volume.mesh import read_ply, read_ply_colours
 
 
@@ -55,8 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         bare = [dataclasses.replace(eye, colours=globe) for eye in bare]
     else:
         bare = []
-    edges = lid_edges(template.mesh.faces, template.region_mask("eyelids"))
-    lips = mouth_edge(template.mesh.faces, template.region_mask("lips"))
+    edges, lips = template_openings(template)
     mouth_ply = args.folder / "mouth.ply"  # the folder's lip colour: the cavity's colours, laid out as every cavity's
     mouth_rgb = read_ply_colours(mouth_ply) if mouth_ply.is_file() else None
     centre, radius = centre_radius(head)

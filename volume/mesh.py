@@ -98,6 +98,13 @@ class Mesh:
         remap[used] = np.arange(used.size)
         return Mesh(self.vertices[used], remap[faces], dict(self.info))
 
+    @staticmethod
+    def joined(meshes: list[Mesh]) -> Mesh:
+        """The `meshes` as one (their vertices in order, each one's triangles renumbered after the ones before)."""
+        offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
+        return Mesh(np.vstack([m.vertices for m in meshes]),
+                    np.vstack([m.faces + offsets[k] for k, m in enumerate(meshes)]))  # fmt: skip
+
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",

@@ -122,9 +122,7 @@ class View3D(QWidget):
                 self.plotter.remove_actor(self.actors.pop("face_parts"), render=False)
                 self.meshes.pop("face_parts", None)
             return
-        offsets = np.cumsum([0] + [len(m.vertices) for m, _ in parts])
-        joined = Mesh(np.vstack([m.vertices for m, _ in parts]),
-                      np.vstack([m.faces + offsets[k] for k, (m, _) in enumerate(parts)]))  # fmt: skip
+        joined = Mesh.joined([m for m, _ in parts])
         poly = self.meshes.get("face_parts")
         if poly is None or poly.n_points != len(joined.vertices):
             if "face_parts" in self.actors:

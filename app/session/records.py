@@ -640,9 +640,7 @@ def write_textured(poser: Poser, template, look: Look, out: Path, comments: list
                               targets={n: mouth_inside(look, v)[0].vertices - mouth[0].vertices
                                        for n, v in posed.items()}))  # fmt: skip
     if eyes:
-        offsets = np.cumsum([0] + [len(e.mesh.vertices) for e in eyes])
-        both = Mesh(np.vstack([e.mesh.vertices for e in eyes]),
-                    np.vstack([e.mesh.faces + offsets[k] for k, e in enumerate(eyes)]))  # fmt: skip
+        both = Mesh.joined([e.mesh for e in eyes])
         write_ply(both, out / "eyes.ply", comments=[*comments, "eyeballs: Stephan et al. 2009 placement, 16 mm "
                                                      "projection"], vertex_colors=np.vstack([e.colours for e in eyes]))
         files["eyes.ply"] = ("the eyeballs in this skull's orbits (" + ", ".join(e.side for e in eyes) + ") with "
